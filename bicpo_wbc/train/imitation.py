@@ -47,8 +47,18 @@ def suite_tokenizer(robot_name: str) -> WordTokenizer:
     return WordTokenizer.from_texts([task.instruction for task in all_tasks(scene)])
 
 
-def make_policy(kind: str, robot: robots.Robot, layout: PairLayout, tokenizer: WordTokenizer, size: ModelSize):
-    """A fresh policy of `kind` sized for the robot's action layout."""
+def make_policy(
+    kind: str,
+    robot: robots.Robot,
+    layout: PairLayout,
+    tokenizer: WordTokenizer,
+    size: ModelSize,
+    variant: dict | None = None,
+):
+    """A fresh policy of `kind` sized for the robot's action layout; `variant` overrides
+    BicpoConfig fields (the ablation switches, e.g. {"use_haar": False}), BICPO-VLA only."""
+    if variant and kind != "bicpo":
+        raise ValueError(f"variant {variant} given for a {kind!r} policy; only BICPO-VLA has ablation switches")
     from controllers.ik import task_space_layout
 
     d_a = task_space_layout(robot.spec).dim if layout.action_space == "task" else robot.spec.n
@@ -66,6 +76,10 @@ def make_policy(kind: str, robot: robots.Robot, layout: PairLayout, tokenizer: W
             history=layout.history,
             expert_layers=size.layers,
         )
+        try:
+            config = dataclasses.replace(config, **(variant or {}))
+        except TypeError as exc:
+            raise ValueError(f"variant {variant}: not BicpoConfig fields ({exc})") from exc
         return BicpoVLA(config)
     flow = FlowMatchingConfig(
         d_a=d_a,
@@ -104,11 +118,13 @@ def train(
     size: ModelSize = ModelSize(),
     progress: bool = True,
     warmup_steps: int | None = None,
+    variant: dict | None = None,
 ) -> dict[str, Path]:
     """Train `kind` on the demonstrations in `data`; returns the written bundle folders.
 
-    For BICPO-VLA, `warmup_steps` (default `steps`) sets the warm-up stage's budget, and an
-    imitation bundle already in `out/imitation` is continued from instead of trained again."""
+    For BICPO-VLA, `warmup_steps` (default `steps`) sets the warm-up stage's budget, `variant`
+    overrides BicpoConfig fields (see make_policy), and an imitation bundle already in
+    `out/imitation` is continued from instead of trained again."""
     torch.manual_seed(seed)
     robot = robots.load_robot(robot_name)
     dataset = load_dataset(data)
@@ -120,7 +136,7 @@ def train(
     normalizer = Normalizer.from_stats(dataset.stats, layout.action_space)
     pairs = build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS)
     train_pairs, val_pairs = pairs.split(0.1, seed)
-    policy = make_policy(kind, robot, layout, tokenizer, size)
+    policy = make_policy(kind, robot, layout, tokenizer, size, variant)
     stages = [("imitation", _without_handoff, False, steps), ("warmup", lambda p: p, True, warmup_steps or steps)]
     if kind != "bicpo":
         stages = [("imitation", lambda p: p, True, steps)]
