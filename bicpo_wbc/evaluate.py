@@ -7,14 +7,17 @@ methods face identical scenes and instructions. Per episode: success of each ins
 chain depth reached, and the mean J_jump and J_trend of its handoffs (joint space, channel
 scales, eq:preference_cost).
 
-    python -m bicpo_wbc.evaluate --robot panda --bundles runs/panda --episodes 20
+    python -m bicpo_wbc.evaluate
 
-writes the tables to docs/RESULTS.md (between markers, so the file's other sections stay) and
-the plots next to it.
+runs all five tables on the shipped bundles (1 handoff quality, 2 delay robustness, 3 chains,
+4 ablations on the Panda suite; 5 handoff quality on the ALOHA suite) and writes each to
+docs/RESULTS.md between its own markers, so the file's other sections stay, with the plots next
+to it. `--robot`, `--bundles`, `--aloha-bundles`, `--episodes` and `--tables 1,4` select.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -140,15 +143,18 @@ def _factory(bundle: Bundle, seed: int, episode: int):
 
 def table(results: list[MethodResult], *, chains: bool = False) -> str:
     """A Markdown table: SR with its Wilson interval, J_jump and J_trend with 95% intervals
-    (and, for chains, success at depth 1..5 and the average chain length)."""
+    (for chains, success at depth 1..5 and the average chain length instead of SR)."""
     if chains:
-        header = "| method | k | " + " | ".join(f"depth {d}" for d in range(1, 6)) + " | avg. length |"
-        lines = [header, "|" + "---|" * 8]
+        depths = " | ".join(f"depth {d}" for d in range(1, 6))
+        header = f"| method | k | {depths} | avg. length | J_jump (rad²) | J_trend (rad²) |"
+        lines = [header, "|" + "---|" * 10]
         for r in results:
             depth = np.array(r.depth)
             rates = [f"{np.mean(depth >= d):.0%}" for d in range(1, 6)]
             mean, half = mean_interval(list(map(float, depth)))
-            lines.append(f"| {r.name} | {r.delay} | " + " | ".join(rates) + f" | {mean:.2f} ± {half:.2f} |")
+            (jump, jh), (trend, th) = mean_interval(r.jump), mean_interval(r.trend)
+            lines.append(f"| {r.name} | {r.delay} | " + " | ".join(rates) + f" | {mean:.2f} ± {half:.2f} | "
+                         f"{jump:.2e} ± {jh:.1e} | {trend:.2e} ± {th:.1e} |")  # fmt: skip
         return "\n".join(lines)
     lines = ["| method | k | episodes | SR (95% CI) | J_jump (rad²) | J_trend (rad²) |", "|---|---|---|---|---|---|"]
     for r in results:
@@ -258,14 +264,35 @@ HANDOFF_ROWS = (
     ("flow matching, naive async", "flow-matching", "replace"),
     ("flow matching, overlap blend 0.3/0.7", "flow-matching", "blend"),
     ("flow matching, temporal ensembling", "flow-matching", "ensemble"),
-    ("flow matching (continuity DPO)", "flow-matching-dpo", "replace"),
     ("flow matching (chosen-only SFT)", "flow-matching-sft", "replace"),
+    ("flow matching (continuity DPO)", "flow-matching-dpo", "replace"),
     ("RTC", "rtc", "replace"),
+    ("RTC (chosen-only SFT)", "rtc-sft", "replace"),
+    ("RTC (continuity DPO)", "rtc-dpo", "replace"),
     ("Legato", "legato", "replace"),
+    ("Legato (chosen-only SFT)", "legato-sft", "replace"),
     ("Legato (continuity DPO)", "legato-dpo", "replace"),
 )
+#: Table 2 and 3 rows: BICPO-VLA and each host, as deployed.
 DELAY_ROWS = (("BICPO-VLA (DPO)", "bicpo"), ("flow matching, naive async", "flow-matching"), ("RTC", "rtc"),
               ("Legato", "legato"))  # fmt: skip
+#: Table 4 rows: the ablation variants of `bicpo_wbc.pipeline.ABLATIONS`, trained at one budget.
+ABLATION_ROWS = (
+    ("Full (instruction at visual query)", "ablation-full"),
+    ("w/o Haar", "ablation-no-haar"),
+    ("w/o BICPO (warm-up, no DPO)", "ablation-no-bicpo"),
+    ("w/o instruction routing", "ablation-no-routing"),
+    ("instruction at query fusion", "ablation-query-fusion"),
+    ("instruction at memory fusion", "ablation-memory-fusion"),
+)
+#: What each table is, for its heading.
+TABLE_TITLES = {
+    1: "Handoff quality, k drawn from {3, 4, 5}",
+    2: "Delay robustness",
+    3: "Chains of five instructions (CALVIN protocol)",
+    4: "Ablations, chains of five instructions",
+    5: "The bimanual ALOHA suite: handoff quality, k drawn from {3, 4, 5}",
+}
 
 
 def _methods(bundles: Path, rows) -> tuple[list[Method], list[str]]:
@@ -279,28 +306,33 @@ def _methods(bundles: Path, rows) -> tuple[list[Method], list[str]]:
     return present, missing
 
 
-def run_tables(robot: str, bundles: Path, *, episodes: int, seed: int, tables: tuple[int, ...], figures: Path) -> str:
-    """The Markdown of the requested tables (1 handoff quality, 2 delay robustness, 3 chains)."""
-    command = f"python -m bicpo_wbc.evaluate --robot {robot} --bundles {bundles} --episodes {episodes} --seed {seed}"
-    parts = [f"Command: `{command} --tables {','.join(map(str, tables))}`"]
-    if 1 in tables:
+def run_table(number: int, robot: str, bundles: Path, *, episodes: int, seed: int, figures: Path) -> str:
+    """The Markdown of one table (see TABLE_TITLES; table 5 is table 1 on the robot given, the
+    ALOHA suite from `main`), under its heading and with the command that reproduces it."""
+    if number not in TABLE_TITLES:
+        raise ValueError(f"table {number}: known tables are {sorted(TABLE_TITLES)}")
+    bundle_flag = "--aloha-bundles" if number == 5 else "--bundles"
+    command = f"python -m bicpo_wbc.evaluate --tables {number} {bundle_flag} {bundles} --episodes {episodes} --seed {seed}"
+    if number != 5:
+        command += f" --robot {robot}"
+    parts = [f"### Table {number}. {TABLE_TITLES[number]}", f"Command: `{command}`"]
+    run = functools.partial(evaluate_method, robot=robot, episodes=episodes, seed=seed)
+    if number in (1, 5):
         methods, missing = _methods(bundles, HANDOFF_ROWS)
-        results = [evaluate_method(m, robot, episodes=episodes, delay="random", seed=seed) for m in methods]
+        results = [run(m, delay="random") for m in methods]
         figure = plot_handoffs(results, figures / f"{robot}_handoffs.png")
-        parts += [f"### Handoff quality, k drawn from {{3, 4, 5}}\n\n{table(results)}"]
+        parts.append(table(results))
         if missing:
             parts.append("Not built for this run: " + "; ".join(missing) + ".")
         parts.append(f"![handoff traces and cost distributions]({figure.name})")
-    if 2 in tables:
+    elif number == 2:
         methods, _ = _methods(bundles, DELAY_ROWS)
-        results = [
-            evaluate_method(m, robot, episodes=episodes, delay=d, seed=seed) for m in methods for d in ("3", "4", "5", "random")
-        ]
-        parts.append(f"### Delay robustness\n\n{table(results)}")
-    if 3 in tables:
-        methods, _ = _methods(bundles, DELAY_ROWS[:2])
-        results = [evaluate_method(m, robot, episodes=episodes, delay="random", seed=seed, chain_length=5) for m in methods]
-        parts.append(f"### Chains of five instructions (CALVIN protocol)\n\n{table(results, chains=True)}")
+        parts.append(table([run(m, delay=d) for m in methods for d in ("3", "4", "5", "random")]))
+    else:
+        methods, missing = _methods(bundles, DELAY_ROWS if number == 3 else ABLATION_ROWS)
+        parts.append(table([run(m, delay="random", chain_length=5) for m in methods], chains=True))
+        if missing:
+            parts.append("Not built for this run: " + "; ".join(missing) + ".")
     return "\n\n".join(parts)
 
 
@@ -321,20 +353,31 @@ def main() -> None:
     import datetime
     import platform
 
-    parser = argparse.ArgumentParser(description="Fixed-seed evaluation tables into docs/RESULTS.md.")
-    parser.add_argument("--robot", required=True)
-    parser.add_argument("--bundles", required=True, type=Path, help="folder of bundles (bicpo, flow-matching, ...)")
-    parser.add_argument("--episodes", type=int, default=20)
+    packaged = Path(__file__).parent / "checkpoints"
+    parser = argparse.ArgumentParser(
+        description="Fixed-seed evaluation tables into docs/RESULTS.md: 1-4 on --robot, 5 on the ALOHA suite."
+    )
+    parser.add_argument("--robot", default="panda", help="the suite of tables 1-4")
+    parser.add_argument("--bundles", type=Path, default=None, help="bundles of tables 1-4 (default: the shipped ones)")
+    parser.add_argument("--aloha-bundles", type=Path, default=packaged / "aloha", help="bundles of table 5")
+    parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tables", default="1,2,3", help="comma-separated: 1 handoff, 2 delays, 3 chains")
+    parser.add_argument("--tables", default="1,2,3,4,5", help="comma-separated table numbers, 1 to 5")
     parser.add_argument("--results", type=Path, default=Path("docs/RESULTS.md"))
     args = parser.parse_args()
-    tables = tuple(int(t) for t in args.tables.split(","))
-    markdown = run_tables(args.robot, args.bundles, episodes=args.episodes, seed=args.seed, tables=tables,
-                          figures=args.results.parent)  # fmt: skip
+    try:
+        tables = [int(t) for t in args.tables.split(",")]
+        if not set(tables) <= set(TABLE_TITLES):
+            raise ValueError
+    except ValueError:
+        parser.error(f"--tables {args.tables!r}: expected comma-separated numbers from 1 to 5")
+    bundles = args.bundles or packaged / args.robot
     stamp = f"{datetime.date.today()}, {platform.machine()} CPU, {args.episodes} episodes per row"
-    write_section(args.results, f"{args.robot}:{args.tables}", f"## {args.robot}: tables {args.tables}\n\n{stamp}\n\n{markdown}")
-    print(markdown)
+    for number in tables:
+        robot, folder = ("aloha", args.aloha_bundles) if number == 5 else (args.robot, bundles)
+        markdown = run_table(number, robot, folder, episodes=args.episodes, seed=args.seed, figures=args.results.parent)
+        write_section(args.results, f"{robot}:table{number}", f"{markdown}\n\n{stamp}")
+        print(markdown, flush=True)
 
 
 if __name__ == "__main__":

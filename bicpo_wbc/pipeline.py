@@ -6,12 +6,20 @@
    in worker processes (`bicpo_wbc.data.generate_episodes`); failed episodes are dropped;
 2. imitation and continuation warm-up of BICPO-VLA, imitation of the flow-matching host and of
    Legato (`bicpo_wbc.train.imitation`); RTC is the host with inference-time guidance;
-3. continuation preference optimization of BICPO-VLA: requests recorded by running it in the
-   executor, same-condition candidates ranked by J_cont, reference-relative Flow-DPO
-   (`bicpo_wbc.train.candidates`, `bicpo_wbc.train.dpo`).
+3. preference stages, one per reference policy (BICPO-VLA after its warm-up, flow matching, RTC,
+   Legato): requests recorded by running the reference in the executor, same-condition
+   candidates ranked by J_cont (`bicpo_wbc.train.candidates`), then reference-relative Flow-DPO
+   and, on the same pairs with the same budget, the chosen-only SFT baseline
+   (`bicpo_wbc.train.dpo`); requests and pairs are kept under `OUT/preference/`;
+4. ablations (table 4 of `bicpo_wbc.evaluate`): BICPO-VLA variants without Haar coordinates,
+   without instruction routing, and with the instruction at query or memory fusion, each trained
+   and preference-optimized like the full model at the ablation budget, beside a full model of
+   that budget and its warm-up ("without BICPO").
 
-The result is one folder of bundles: bicpo (after DPO), bicpo-imitation (without the
-continuation stage), bicpo-warmup (before DPO), flow-matching, rtc, legato.
+The result is one folder of bundles: bicpo (after DPO), bicpo-sft, bicpo-warmup (before DPO),
+bicpo-imitation (without the continuation stage), flow-matching, rtc, legato, each host's -dpo
+and -sft, and ablation-*. Each stage is skipped once its output exists, so an interrupted run
+resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -30,25 +38,69 @@ import numpy as np
 import robots
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_expert_episode
-from bicpo_wbc.train.bundle import load_bundle, save_bundle
+from bicpo_wbc.train.bundle import load_bundle, save_bundle, save_derived
+from bicpo_wbc.train.candidates import CandidateConfig
 from bicpo_wbc.train.imitation import ModelSize, train
 from policies.rtc import RTCConfig
+
+#: Preference stages: (reference bundle, its continuity-DPO bundle, its chosen-only SFT bundle).
+PREFERENCE_STAGES = (
+    ("bicpo-warmup", "bicpo", "bicpo-sft"),
+    ("flow-matching", "flow-matching-dpo", "flow-matching-sft"),
+    ("rtc", "rtc-dpo", "rtc-sft"),
+    ("legato", "legato-dpo", "legato-sft"),
+)
+
+#: Table 4's BICPO-VLA variants: name -> BicpoConfig switches (the paper's "Ablation Studies").
+ABLATIONS = {
+    "full": {},
+    "no-haar": {"use_haar": False},
+    "no-routing": {"instruction_routing": False},
+    "query-fusion": {"instruction_entry": "query_fusion"},
+    "memory-fusion": {"instruction_entry": "memory_fusion"},
+}
+
+
+@dataclass(frozen=True)
+class Budget:
+    """A BICPO-VLA training budget: imitation and warm-up optimizer steps, peak learning rate."""
+
+    steps: int
+    warmup_steps: int
+    lr: float
 
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Budgets of the pipeline (the defaults are what the shipped bundles were built with)."""
+    """Budgets of the pipeline (the defaults are what the shipped bundles were built with).
+
+    Attributes:
+        demonstrations: scripted-expert episodes attempted (failed ones are dropped).
+        bicpo: the main BICPO-VLA budget.
+        host_steps, host_lr: imitation budget of the flow-matching host and of Legato.
+        batch_size, size: shared by every imitation run.
+        dpo_episodes: episodes of 160 cycles whose requests each preference stage records.
+        dpo_steps: optimizer steps of every DPO and SFT run.
+        workers: processes that record demonstrations.
+        legato: build Legato and its preference stage.
+        ablations: build table 4's variants, at `ablation` (the budget the variants and their
+            own full model share, smaller than the main one).
+        candidates: how preference pairs are drawn and ranked (its seed is replaced by the run's).
+    """
 
     demonstrations: int = 240
-    imitation_steps: int = 1500
-    warmup_steps: int = 500
-    host_steps: int = 800
+    bicpo: Budget = Budget(steps=6000, warmup_steps=1500, lr=1e-3)
+    host_steps: int = 3000
+    host_lr: float = 1e-3
     batch_size: int = 64
     size: ModelSize = ModelSize()
     dpo_episodes: int = 12
     dpo_steps: int = 150
     workers: int = 2
     legato: bool = True
+    ablations: bool = True
+    ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4)
+    candidates: CandidateConfig = CandidateConfig()
 
 
 def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int) -> Path:
@@ -62,6 +114,10 @@ def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int) -
     return write_dataset(out, episodes, robot=robot, fps=fps)
 
 
+def _done(bundle: Path) -> bool:
+    return (bundle / "bundle.json").is_file()
+
+
 def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = PipelineConfig()) -> Path:
     """Run every stage; returns the folder of bundles."""
     out = Path(out)
@@ -73,70 +129,113 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
         demonstrations(robot, data, config.demonstrations, seed, config.workers)
     print(f"demonstrations: {len(load_dataset(data, with_stats=False).episodes)} episodes ({time.perf_counter() - start:.0f} s)")
     kwargs = dict(seed=seed, batch_size=config.batch_size, size=config.size)
-    if not (bundles / "bicpo-warmup" / "bundle.json").is_file():  # each stage is skipped once done
-        written = train("bicpo", robot, data, out / "bicpo", steps=config.imitation_steps,
-                        warmup_steps=config.warmup_steps, **kwargs)  # fmt: skip
+    if not _done(bundles / "bicpo-warmup"):
+        budget = config.bicpo
+        written = train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
+                        lr=budget.lr, **kwargs)  # fmt: skip
         shutil.copytree(written["imitation"], bundles / "bicpo-imitation", dirs_exist_ok=True)
         shutil.copytree(written["warmup"], bundles / "bicpo-warmup", dirs_exist_ok=True)
     for kind in ("flow-matching", "legato") if config.legato else ("flow-matching",):
-        if not (bundles / kind / "bundle.json").is_file():
-            host = train(kind, robot, data, out / kind, steps=config.host_steps, **kwargs)["imitation"]
+        if not _done(bundles / kind):
+            host = train(kind, robot, data, out / kind, steps=config.host_steps, lr=config.host_lr, **kwargs)["imitation"]
             shutil.copytree(host, bundles / kind, dirs_exist_ok=True)
     fm = load_bundle(bundles / "flow-matching", robot=robot)
     save_bundle(bundles / "rtc", robot=robot, kind="rtc", policy=fm.policy, tokenizer=fm.tokenizer,
                 normalizer=fm.normalizer, layout=fm.layout, rtc=RTCConfig(execution_horizon=fm.layout.stride))  # fmt: skip
     print(f"imitation done ({time.perf_counter() - start:.0f} s)")
-    continuation_dpo(robot, bundles / "bicpo-warmup", data, bundles / "bicpo", seed=seed, config=config)
-    print(f"DPO done ({time.perf_counter() - start:.0f} s)")
+    for reference, dpo, sft in PREFERENCE_STAGES:
+        if _done(bundles / reference) and not (_done(bundles / dpo) and _done(bundles / sft)):
+            preference_stage(robot, bundles / reference, data, out / "preference" / reference, bundles / dpo,
+                             bundles / sft, seed=seed, config=config)  # fmt: skip
+    print(f"preference stages done ({time.perf_counter() - start:.0f} s)")
+    if config.ablations:
+        ablations(robot, data, out, bundles, seed=seed, config=config)
+        print(f"ablations done ({time.perf_counter() - start:.0f} s)")
     return bundles
 
 
-def continuation_dpo(robot: str, reference: Path, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> Path:
-    """BICPO: record requests of the reference bundle, build preference pairs, Flow-DPO."""
+def preference_stage(
+    robot: str, reference: Path, data: Path, work: Path, dpo_out: Path, sft_out: Path | None, *, seed: int,
+    config: PipelineConfig,
+) -> dict:  # fmt: skip
+    """Continuation preference optimization of one reference bundle: record its requests, build
+    same-condition preference pairs (both kept in `work`), then Flow-DPO into `dpo_out` and, from
+    a fresh copy of the reference on the same pairs, replay and budget, chosen-only SFT into
+    `sft_out` (None: no SFT). A report (request and pair counts, what the ranking dropped) goes
+    to `<dpo_out>-dpo.json`; with no pair there is nothing to learn and no bundle is written.
+    Returns the report."""
     from bicpo_wbc.policy_source import policy_ik_config
     from bicpo_wbc.sim.observations import MAX_OBJECTS
     from bicpo_wbc.train.batches import build_pairs
-    from bicpo_wbc.train.candidates import CandidateConfig, build_preference_pairs, record_requests
-    from bicpo_wbc.train.dpo import DPOConfig, train_dpo
+    from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer, build_preference_pairs, record_requests
+    from bicpo_wbc.train.dpo import DPOConfig, train_dpo, train_sft
     from controllers.ik import ChunkIK
 
     bundle = load_bundle(reference, robot=robot)
-    requests = record_requests(bundle, episodes=config.dpo_episodes, cycles=160, seed=seed)
-    ik = ChunkIK(robots.load_robot(robot), policy_ik_config(robot))
-    pairs = build_preference_pairs(bundle.policy, requests, ik, bundle.normalizer, CandidateConfig(seed=seed))
-    report = {"requests": len(requests), "pairs": len(pairs), "ranking": pairs.meta}
-    out.mkdir(parents=True, exist_ok=True)
-    (out.parent / f"{out.name}-dpo.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    if (work / "pairs" / "meta.json").is_file():
+        requests, pairs = RequestBuffer.load(work / "requests"), PreferencePairs.load(work / "pairs")
+    else:
+        requests = record_requests(bundle, episodes=config.dpo_episodes, cycles=160, seed=seed)
+        ik = ChunkIK(robots.load_robot(robot), policy_ik_config(robot))
+        ranking = dataclasses.replace(config.candidates, seed=seed)
+        pairs = build_preference_pairs(bundle.policy, requests, ik, bundle.normalizer, ranking)
+        requests.save(work / "requests")
+        pairs.save(work / "pairs")
+    report = {"reference": reference.name, "requests": len(requests), "pairs": len(pairs), "ranking": pairs.meta}
+    dpo_out.parent.mkdir(parents=True, exist_ok=True)
+    (dpo_out.parent / f"{dpo_out.name}-dpo.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
     if len(pairs) == 0:
-        raise RuntimeError(
-            f"no preference pairs from {len(requests)} requests (see {out.name}-dpo.json): the reference policy's "
-            "candidates were all invalid or within the margin; DPO has nothing to learn from"
-        )
-    replay = build_pairs(
-        load_dataset(data), ik.robot, bundle.tokenizer, bundle.normalizer, bundle.layout, n_objects=MAX_OBJECTS
-    )
+        print(f"{reference.name}: no preference pair from {len(requests)} requests (see {dpo_out.name}-dpo.json): "
+              "every candidate was invalid or within the margin; no DPO or SFT bundle written")  # fmt: skip
+        return report
+    replay = build_pairs(load_dataset(data), robots.load_robot(robot), bundle.tokenizer, bundle.normalizer,
+                         bundle.layout, n_objects=MAX_OBJECTS)  # fmt: skip
     energy = float(np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy])))
-    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=10.0 / max(energy, 1e-3))
-    policy = train_dpo(bundle.policy, pairs, requests, replay, dpo)
-    return save_bundle(out, robot=robot, kind="bicpo", policy=policy, tokenizer=bundle.tokenizer,
-                       normalizer=bundle.normalizer, layout=bundle.layout)  # fmt: skip
+    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=10.0 / max(energy, 1e-3), progress=False)
+    save_derived(dpo_out, bundle, train_dpo(bundle.policy, pairs, requests, replay, dpo))
+    if sft_out is not None:
+        fresh = load_bundle(reference, robot=robot)
+        save_derived(sft_out, fresh, train_sft(fresh.policy, pairs, requests, replay, dpo))
+    return report
+
+
+def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, config: PipelineConfig) -> None:
+    """Table 4's bundles: every ABLATIONS variant trained at `config.ablation` and optimized by
+    its own preference stage into `ablation-<name>`; the full variant's warm-up is also
+    `ablation-no-bicpo` (the full model without BICPO)."""
+    budget = config.ablation
+    for name, variant in ABLATIONS.items():
+        run = out / "ablations" / name
+        if not _done(run / "final"):
+            train("bicpo", robot, data, run, steps=budget.steps, warmup_steps=budget.warmup_steps, lr=budget.lr,
+                  variant=variant, seed=seed, batch_size=config.batch_size, size=config.size)  # fmt: skip
+        if name == "full" and not _done(bundles / "ablation-no-bicpo"):
+            shutil.copytree(run / "final", bundles / "ablation-no-bicpo", dirs_exist_ok=True)
+        if not _done(bundles / f"ablation-{name}"):
+            preference_stage(robot, run / "final", data, out / "preference" / f"ablation-{name}",
+                             bundles / f"ablation-{name}", None, seed=seed, config=config)  # fmt: skip
 
 
 def main() -> None:
+    defaults = PipelineConfig()
     parser = argparse.ArgumentParser(description="Build every policy bundle of a robot from scratch.")
     parser.add_argument("--robot", required=True, choices=robots.available_robots())
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--demonstrations", type=int, default=PipelineConfig.demonstrations)
-    parser.add_argument("--steps", type=int, default=PipelineConfig.imitation_steps, help="BICPO-VLA imitation steps")
-    parser.add_argument("--warmup-steps", type=int, default=PipelineConfig.warmup_steps)
-    parser.add_argument("--host-steps", type=int, default=PipelineConfig.host_steps)
-    parser.add_argument("--dpo-steps", type=int, default=PipelineConfig.dpo_steps)
+    parser.add_argument("--demonstrations", type=int, default=defaults.demonstrations)
+    parser.add_argument("--steps", type=int, default=defaults.bicpo.steps, help="BICPO-VLA imitation steps")
+    parser.add_argument("--warmup-steps", type=int, default=defaults.bicpo.warmup_steps)
+    parser.add_argument("--lr", type=float, default=defaults.bicpo.lr, help="BICPO-VLA peak learning rate")
+    parser.add_argument("--host-steps", type=int, default=defaults.host_steps)
+    parser.add_argument("--host-lr", type=float, default=defaults.host_lr)
+    parser.add_argument("--dpo-steps", type=int, default=defaults.dpo_steps)
     parser.add_argument("--no-legato", action="store_true", help="skip the Legato host")
+    parser.add_argument("--no-ablations", action="store_true", help="skip table 4's variants")
     args = parser.parse_args()
     config = dataclasses.replace(
-        PipelineConfig(), demonstrations=args.demonstrations, imitation_steps=args.steps, warmup_steps=args.warmup_steps,
-        host_steps=args.host_steps, dpo_steps=args.dpo_steps, legato=not args.no_legato,
+        defaults, demonstrations=args.demonstrations, bicpo=Budget(args.steps, args.warmup_steps, args.lr),
+        host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, legato=not args.no_legato,
+        ablations=not args.no_ablations,
     )  # fmt: skip
     print(build_all(args.robot, args.out, seed=args.seed, config=config))
 

@@ -5,54 +5,22 @@ import numpy as np
 import pytest
 import torch
 
-from bicpo_wbc.data import Episode, load_dataset, write_dataset
+from bicpo_wbc.data import load_dataset, write_dataset
 from bicpo_wbc.rollout import HandoffRollout
 from bicpo_wbc.sim import make_scene
-from bicpo_wbc.sim.observations import MAX_OBJECTS, observe
+from bicpo_wbc.sim.observations import MAX_OBJECTS
 from bicpo_wbc.train.batches import Normalizer, PairError, PairLayout, build_pairs, history_steps
 from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
-from controllers.ik import task_space_chunk
 from controllers.timing import ServoState
-
-
-def _moving_episode(scene, seed, cycles=40):
-    """A real recorded episode: a smooth joint motion executed by the servo in the scene."""
-    scene.reset(np.random.default_rng(seed))
-    spec, servo = scene.robot.spec, scene.servo
-    rows = {k: [] for k in ("state", "objects", "q", "v", "a", "command", "action")}
-    for t in range(cycles):
-        obs = observe(scene)
-        rows["state"].append(np.r_[obs.q, obs.v])
-        rows["objects"].append(obs.objects.reshape(-1))
-        for name, value in zip(("q", "v", "a", "command"), (servo.state.q, servo.state.v, servo.state.a, servo.state.command)):
-            rows[name].append(value)
-        u = spec.home.copy()
-        u[:7] += 0.15 * np.sin(0.3 * t + seed)
-        u[7] = 0.03
-        servo.execute(u)
-        rows["action"].append(u)
-    action = np.array(rows["action"])
-    return Episode(
-        instruction="pick up the red block",
-        state=np.array(rows["state"], dtype=np.float32),
-        objects=np.array(rows["objects"], dtype=np.float32),
-        action=action,
-        task_action=task_space_chunk(scene.robot, action),
-        servo_q=np.array(rows["q"]),
-        servo_v=np.array(rows["v"]),
-        servo_a=np.array(rows["a"]),
-        servo_command=np.array(rows["command"]),
-        success=True,
-        seed=seed,
-    )
+from recorded import moving_episode
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     scene = make_scene("panda")
     root = tmp_path_factory.mktemp("demos") / "panda"
-    return load_dataset(write_dataset(root, [_moving_episode(scene, s) for s in range(2)], robot="panda", fps=20.0))
+    return load_dataset(write_dataset(root, [moving_episode(scene, s) for s in range(2)], robot="panda", fps=20.0))
 
 
 def test_pairs_hold_the_rolled_handoff_and_the_aligned_targets(dataset, panda):

@@ -93,6 +93,21 @@ def save_bundle(
     return path
 
 
+def save_derived(path: str | Path, bundle: Bundle, policy: ChunkPolicy) -> Path:
+    """Write `policy`, a fine-tuned copy of `bundle`'s policy (DPO, SFT), as a bundle with
+    everything else of `bundle`: robot, kind, tokenizer, normalizer, layout, handoff flag, and
+    for kind "rtc" the RTCSampler's config (its host is what is saved)."""
+    if bundle.kind == "rtc":
+        if not isinstance(policy, RTCSampler):
+            raise BundleError(f"an 'rtc' bundle saves an RTCSampler, got a {type(policy).__name__}")
+        policy, rtc = policy.host, policy.config
+    else:
+        rtc = None
+    return save_bundle(path, robot=bundle.robot, kind=bundle.kind, policy=policy, tokenizer=bundle.tokenizer,
+                       normalizer=bundle.normalizer, layout=bundle.layout, handoff_active=bundle.handoff_active,
+                       rtc=rtc)  # fmt: skip
+
+
 def _read(path: Path) -> str:
     try:
         return path.read_text()

@@ -1,0 +1,96 @@
+"""The pipeline's preference stage: from one reference bundle, its recorded requests and pairs
+are kept, and continuity-DPO and chosen-only SFT bundles are written from the same pairs, each
+changing only the parameters DPO may change."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import robots
+from bicpo_wbc.data import write_dataset
+from bicpo_wbc.pipeline import ABLATIONS, PipelineConfig, preference_stage
+from bicpo_wbc.sim import make_scene
+from bicpo_wbc.train.batches import Normalizer, PairLayout
+from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle, save_derived
+from bicpo_wbc.train.candidates import CandidateConfig, PreferencePairs, RequestBuffer
+from bicpo_wbc.train.dpo import dpo_parameters
+from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
+from controllers.ik import task_space_chunk
+from policies.bicpo_vla import BicpoVLA
+from policies.rtc import RTCConfig
+from recorded import moving_episode
+
+TINY = ModelSize(d_model=32, heads=2, layers=1)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    scene = make_scene("panda")
+    root = tmp_path_factory.mktemp("demos") / "panda"
+    return write_dataset(root, [moving_episode(scene, s) for s in range(2)], robot="panda", fps=20.0)
+
+
+def _reference(kind: str, path):
+    """An untrained tiny bundle whose chunks stay within millimetres of the home pose (reachable)."""
+    robot, tokenizer = robots.load_robot("panda"), suite_tokenizer("panda")
+    torch.manual_seed(0)
+    layout = PairLayout(alignment="handoff" if kind == "bicpo" else "request")
+    policy = make_policy("flow-matching" if kind == "rtc" else kind, robot, layout, tokenizer, TINY)
+    n, home = robot.spec.n, task_space_chunk(robot, robot.spec.home[None])[0]
+    std = np.r_[[0.005] * 3, [0.01] * 6, [0.001]]
+    normalizer = Normalizer(home, std, np.zeros(2 * n), np.ones(2 * n), robot.spec.home, np.ones(n))
+    return save_bundle(path, robot="panda", kind=kind, policy=policy, tokenizer=tokenizer, normalizer=normalizer,
+                       layout=layout, rtc=RTCConfig() if kind == "rtc" else None)  # fmt: skip
+
+
+def _changed(reference, other) -> set[str]:
+    """Names of the parameters that differ between two policies of the same architecture."""
+    a, b = dict(reference.named_parameters()), dict(other.named_parameters())
+    return {name for name in a if not torch.equal(a[name], b[name])}
+
+
+@pytest.mark.parametrize("kind", ["bicpo", "rtc"])
+def test_the_preference_stage_writes_dpo_and_sft_from_the_same_pairs(kind, demos, tmp_path):
+    reference = _reference(kind, tmp_path / "reference")
+    config = PipelineConfig(dpo_episodes=1, dpo_steps=3, candidates=CandidateConfig(margin=1e-6))
+    work, dpo, sft = tmp_path / "work", tmp_path / "dpo", tmp_path / "sft"
+    report = preference_stage("panda", reference, demos, work, dpo, sft, seed=0, config=config)
+
+    assert report["pairs"] > 0 and report["requests"] == 20  # 160 cycles, a request every 8
+    assert json.loads((tmp_path / "dpo-dpo.json").read_text())["pairs"] == report["pairs"]
+    pairs, requests = PreferencePairs.load(work / "pairs"), RequestBuffer.load(work / "requests")
+    assert len(pairs) == report["pairs"] and len(requests) == report["requests"]
+    assert np.all(pairs.preferred_cost < pairs.rejected_cost)
+
+    base, tuned, imitated = (load_bundle(p, robot="panda", kind=kind).policy for p in (reference, dpo, sft))
+    allowed = {name for name, p in base.named_parameters() if any(p is q for q in dpo_parameters(base))}
+    for policy in (tuned, imitated):
+        changed = _changed(base, policy)
+        assert changed and changed <= allowed
+    assert _changed(tuned, imitated), "DPO and SFT optimize different objectives"
+    if kind == "bicpo":
+        assert isinstance(base, BicpoVLA) and "generator.W_g.weight" in _changed(base, tuned)
+
+
+def test_a_derived_bundle_keeps_everything_but_the_weights(tmp_path):
+    reference = load_bundle(_reference("rtc", tmp_path / "rtc"), robot="panda", kind="rtc")
+    path = save_derived(tmp_path / "copy", reference, reference.policy)
+    copy = load_bundle(path, robot="panda", kind="rtc")
+    assert copy.policy.config == reference.policy.config and copy.layout == reference.layout
+    assert (tmp_path / "copy" / "normalizer.json").read_text() == (tmp_path / "rtc" / "normalizer.json").read_text()
+    with pytest.raises(BundleError, match="RTCSampler"):
+        save_derived(tmp_path / "bad", reference, reference.policy.host)
+
+
+def test_every_ablation_variant_builds_a_distinct_policy():
+    robot, tokenizer = robots.load_robot("panda"), suite_tokenizer("panda")
+    configs = [make_policy("bicpo", robot, PairLayout(), tokenizer, TINY, variant).config for variant in ABLATIONS.values()]
+    assert len({repr(c) for c in configs}) == len(ABLATIONS)
+    with pytest.raises(ValueError, match="not BicpoConfig fields"):
+        make_policy("bicpo", robot, PairLayout(), tokenizer, TINY, {"use_haa": False})
+    with pytest.raises(ValueError, match="only BICPO-VLA"):
+        make_policy("legato", robot, PairLayout(), tokenizer, TINY, {"use_haar": False})
