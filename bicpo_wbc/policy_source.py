@@ -100,7 +100,7 @@ class PolicySource:
             instruction_mask=self._instruction_mask,
             visual=as_tensor([s[0] for s in steps]),
             visual_mask=as_tensor([s[1] for s in steps], torch.bool) & as_tensor(valid, torch.bool)[..., None],
-            proprio=as_tensor([self.normalizer.proprio(s[2]) for s in steps]),
+            proprio=as_tensor([self.layout.proprio_features(s[2], self.normalizer) for s in steps]),
             executed=as_tensor([self.normalizer.commands(s[3]) for s in steps]),
             history_mask=as_tensor(valid, torch.bool),
             handoff=as_tensor(request.handoff.features * self._handoff_scale),

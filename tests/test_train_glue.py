@@ -12,6 +12,7 @@ from bicpo_wbc.sim.observations import MAX_OBJECTS
 from bicpo_wbc.train.batches import Normalizer, PairError, PairLayout, build_pairs, history_steps
 from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
+from controllers.ik import task_space_chunk
 from controllers.timing import ServoState
 from recorded import moving_episode
 
@@ -44,6 +45,8 @@ def test_pairs_hold_the_rolled_handoff_and_the_aligned_targets(dataset, panda):
     assert not pairs.history_mask[1][:2].any() and not pairs.visual_mask[1][:2].any()
     with pytest.raises(PairError):
         PairLayout(horizon=15)
+    with pytest.raises(PairError, match="proprio"):
+        PairLayout(proprio="velocity")
 
 
 def test_bundles_round_trip_and_reject_what_they_are_not(dataset, panda, tmp_path):
@@ -83,3 +86,44 @@ def test_host_bundles_round_trip(dataset, panda, tmp_path, kind):
     assert loaded.config == policy.config
     for a, b in zip(policy.state_dict().values(), loaded.state_dict().values()):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("proprio", ["position_velocity", "position"])
+def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, proprio):
+    """A policy run in the executor, recorded as a demonstration: the batch the source built at
+    each request equals the training pair of that request cycle (history, masks, handoff)."""
+    from bicpo_wbc.episodes import run_episode
+    from bicpo_wbc.executor import FixedDelay
+    from bicpo_wbc.policy_source import bundle_source, policy_ik_config
+    from bicpo_wbc.sim import sample_task
+    from bicpo_wbc.train.bundle import Bundle
+    from bicpo_wbc.train.candidates import RecordingSource
+    from controllers.ik import ChunkIK
+
+    scene, tokenizer = make_scene("panda"), suite_tokenizer("panda")
+    layout = PairLayout(delays=(4,), proprio=proprio)
+    n, home = panda.spec.n, task_space_chunk(panda, panda.spec.home[None])[0]
+    std = np.r_[[0.005] * 3, [0.01] * 6, [0.001]]
+    normalizer = Normalizer(home, std, np.full(2 * n, 0.1), np.full(2 * n, 0.5), panda.spec.home, np.full(n, 0.3))
+    torch.manual_seed(0)
+    bundle = Bundle("panda", "bicpo", make_policy("bicpo", panda, layout, tokenizer, ModelSize(32, 2, 1)), tokenizer,
+                    normalizer, layout, handoff_active=True)  # fmt: skip
+    rng = np.random.default_rng(3)
+    scene.reset(rng)
+    task = sample_task(scene, rng)
+    sources = []
+
+    def factory(scene, task, rng):
+        sources.append(bundle_source(bundle, scene, task.instruction, source_class=RecordingSource))
+        return sources[-1]
+
+    mapper = ChunkIK(panda, policy_ik_config("panda")).mapper("task", accept_infeasible=True)
+    result = run_episode(scene, task, factory, mapper, FixedDelay(4), layout.stride, 2.0, rng, record=True)
+    dataset = load_dataset(write_dataset(tmp_path / "panda", list(result.episodes), robot="panda", fps=20.0))
+    pairs = build_pairs(dataset, panda, tokenizer, normalizer, layout, request_stride=1, n_objects=MAX_OBJECTS)
+    requests = sources[0].buffer()
+    assert len(requests) >= 4 and requests.proprio.shape[-1] == layout.proprio_dim(n)
+    for j, cycle in enumerate(requests.cycle):
+        for name in ("visual", "visual_mask", "proprio", "executed", "history_mask", "instruction"):
+            np.testing.assert_allclose(getattr(requests, name)[j], getattr(pairs, name)[cycle], atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(requests.handoff[j], pairs.handoff[cycle], atol=1e-5)

@@ -5,8 +5,9 @@ float64) and the policy side (torch float32). Both build the same inputs, from t
 `PairLayout`, so a policy sees at deployment exactly what it was trained on:
 
     history   T steps at stride s cycles, ending at the request cycle r (left-padded, masked):
-              object tokens (N_obj, d_v), proprio [q; v] and the command executed before the
-              step (servo.command = u_{t-1}), proprio and commands normalized
+              object tokens (N_obj, d_v), proprio ([q; v], or q alone: PairLayout.proprio) and
+              the command executed before the step (servo.command = u_{t-1}), proprio and
+              commands normalized
     handoff   [h_{r+k}; dh] of the frozen rollout of servo state r through action[r : r+k]
     target    H actions from r + k ("handoff" alignment: BICPO-VLA) or from r ("request"
               alignment: the flow-matching hosts, whose first k entries are skipped at run
@@ -53,6 +54,9 @@ class PairLayout:
         action_space: "task" (end-effector poses + gripper) or "joint" (channel positions).
         alignment: "handoff" (chunk starts at r + k) or "request" (chunk starts at r).
         max_instruction: L, instruction tokens.
+        proprio: "position_velocity" ([q; v], d_p = 2n) or "position" (q, d_p = n). Without
+            the measured velocity a policy cannot copy the motion it is in from its input, and
+            its own small deviations in closed loop do not read as a different behavior.
     """
 
     horizon: int = 16
@@ -62,6 +66,7 @@ class PairLayout:
     action_space: Literal["task", "joint"] = "task"
     alignment: Literal["handoff", "request"] = "handoff"
     max_instruction: int = 16
+    proprio: Literal["position_velocity", "position"] = "position_velocity"
 
     def __post_init__(self):
         if self.horizon < 2 or self.horizon % 2:
@@ -70,6 +75,17 @@ class PairLayout:
             raise PairError(f"history {self.history}, stride {self.stride}, delays {self.delays}: must be >= 1")
         if self.action_space not in ("task", "joint") or self.alignment not in ("handoff", "request"):
             raise PairError(f"action_space {self.action_space!r} / alignment {self.alignment!r} unknown")
+        if self.proprio not in ("position_velocity", "position"):
+            raise PairError(f"proprio {self.proprio!r} unknown; known: 'position_velocity', 'position'")
+
+    def proprio_dim(self, n: int) -> int:
+        """d_p, the proprio features per history step of a robot with n channels."""
+        return 2 * n if self.proprio == "position_velocity" else n
+
+    def proprio_features(self, state: np.ndarray, normalizer: "Normalizer") -> np.ndarray:
+        """Normalized proprio features (..., d_p) of measured states [q; v] (..., 2n)."""
+        features = normalizer.proprio(state)
+        return features if self.proprio == "position_velocity" else features[..., : state.shape[-1] // 2]
 
 
 @dataclass(frozen=True)
@@ -216,7 +232,7 @@ def build_pairs(
                 rows["instruction_mask"].append(mask[0].numpy())
                 rows["visual"].append(objects[steps])
                 rows["visual_mask"].append(np.any(objects[steps] != 0, axis=-1) & valid[:, None])
-                rows["proprio"].append(normalizer.proprio(episode.state[steps]))
+                rows["proprio"].append(layout.proprio_features(episode.state[steps], normalizer))
                 rows["executed"].append(normalizer.commands(episode.servo_command[steps]))
                 rows["history_mask"].append(valid)
                 rows["handoff"].append(handoff.features)

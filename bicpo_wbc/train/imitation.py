@@ -71,7 +71,7 @@ def make_policy(
             action_dim=d_a,
             n_channels=n,
             d_v=TOKEN_DIM,
-            d_p=2 * n,
+            d_p=layout.proprio_dim(n),
             vocab_size=tokenizer.vocab_size,
             history=layout.history,
             expert_layers=size.layers,
@@ -84,7 +84,7 @@ def make_policy(
     flow = FlowMatchingConfig(
         d_a=d_a,
         d_v=TOKEN_DIM,
-        d_p=2 * n,
+        d_p=layout.proprio_dim(n),
         n=n,
         vocab_size=tokenizer.vocab_size,
         H=layout.horizon,
@@ -119,19 +119,21 @@ def train(
     progress: bool = True,
     warmup_steps: int | None = None,
     variant: dict | None = None,
+    proprio: str = "position_velocity",
 ) -> dict[str, Path]:
     """Train `kind` on the demonstrations in `data`; returns the written bundle folders.
 
     For BICPO-VLA, `warmup_steps` (default `steps`) sets the warm-up stage's budget, `variant`
-    overrides BicpoConfig fields (see make_policy), and an imitation bundle already in
-    `out/imitation` is continued from instead of trained again."""
+    overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio features
+    (`PairLayout.proprio`), and an imitation bundle already in `out/imitation` is continued
+    from instead of trained again."""
     torch.manual_seed(seed)
     robot = robots.load_robot(robot_name)
     dataset = load_dataset(data)
     if dataset.robot != robot_name:
         raise ValueError(f"{data}: demonstrations of robot {dataset.robot!r}, not {robot_name!r}")
     alignment = "handoff" if kind == "bicpo" else "request"
-    layout = PairLayout(alignment=alignment)
+    layout = PairLayout(alignment=alignment, proprio=proprio)
     tokenizer = suite_tokenizer(robot_name)
     normalizer = Normalizer.from_stats(dataset.stats, layout.action_space)
     pairs = build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS)
