@@ -190,33 +190,49 @@ def as_json(results: list[MethodResult]) -> list[dict]:
     return rows
 
 
-def plot_handoffs(results: list[MethodResult], path: Path, *, channel: int = 0, cycles: int = 160) -> Path:
-    """Handoff traces of one joint's command for each method (first episode), handoffs marked,
-    and the distribution of J_jump and J_trend per method; one PNG."""
+def _trace(axis, result: MethodResult, channel: int, cycles: int, style: str = "-") -> None:
+    """One method's command of `channel` over its first episode's first `cycles`, handoffs dotted."""
+    commands = np.array(list(result.results[0].log.commands))[:cycles, channel]
+    line = axis.plot(commands, style, label=result.name, lw=1.2)[0]
+    marks = [h.cycle for h in result.results[0].log.handoffs if h.cycle < len(commands)]
+    axis.plot(marks, commands[marks], "o", ms=3, color=line.get_color())
+
+
+def plot_handoffs(
+    results: list[MethodResult],
+    path: Path,
+    *,
+    pairs: tuple[tuple[str, str], ...] = (),
+    channel: int = 0,
+    cycles: int = 160,
+) -> Path:
+    """One PNG: handoff traces of one joint's command (first episode, handoffs marked) and the
+    distribution of J_jump and J_trend per method. With `pairs` of (base, fine-tuned) method
+    names, one trace panel per pair present in `results` (e.g. base vs DPO); otherwise one
+    panel with every method."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (trace, costs) = plt.subplots(1, 2, figsize=(11, 3.8))
-    for r in results:
-        if not r.results:
-            continue
-        log = r.results[0].log
-        commands = np.array(list(log.commands))[:cycles, channel]
-        line = trace.plot(commands, label=r.name, lw=1.2)[0]
-        marks = [h.cycle for h in log.handoffs if h.cycle < len(commands)]
-        trace.plot(marks, commands[marks], "o", ms=3, color=line.get_color())
-    trace.set_xlabel("control cycle")
-    trace.set_ylabel(f"command, channel {channel} (rad)")
-    trace.set_title("handoff traces (dots: handoffs)")
-    trace.legend(fontsize=7)
+    by_name = {r.name: r for r in results if r.results}
+    groups = [tuple(by_name[n] for n in pair) for pair in pairs if all(n in by_name for n in pair)]
+    groups = groups or [tuple(by_name.values())]
+    fig, axes = plt.subplots(1, len(groups) + 1, figsize=(4.2 * len(groups) + 6, 3.8), squeeze=False)
+    for axis, group in zip(axes[0], groups):
+        for result, style in zip(group, ("-", "--", ":", "-.") * len(group)):
+            _trace(axis, result, channel, cycles, style)
+        axis.set_xlabel("control cycle")
+        axis.set_ylabel(f"command, channel {channel} (rad)")
+        axis.set_title("handoff traces (dots: handoffs)", fontsize=9)
+        axis.legend(fontsize=7)
+    costs = axes[0][-1]
     data = [np.log10(np.maximum(r.jump, 1e-12)) for r in results] + [
         np.log10(np.maximum(r.trend, 1e-12)) for r in results
     ]
     labels = [f"{r.name}\njump" for r in results] + [f"{r.name}\ntrend" for r in results]
     costs.boxplot(data, tick_labels=labels)
-    costs.tick_params(axis="x", labelsize=6, rotation=60)
+    costs.tick_params(axis="x", labelsize=5, rotation=75)
     costs.set_ylabel("log10 cost per episode (rad²)")
     costs.set_title("handoff costs")
     fig.tight_layout()
@@ -273,6 +289,13 @@ HANDOFF_ROWS = (
     ("Legato (chosen-only SFT)", "legato-sft", "replace"),
     ("Legato (continuity DPO)", "legato-dpo", "replace"),
 )
+#: Tables 1 and 5 trace each base policy beside its continuity-DPO version.
+TRACE_PAIRS = (
+    ("BICPO-VLA (warm-up, no DPO)", "BICPO-VLA (DPO)"),
+    ("flow matching, naive async", "flow matching (continuity DPO)"),
+    ("RTC", "RTC (continuity DPO)"),
+    ("Legato", "Legato (continuity DPO)"),
+)
 #: Table 2 and 3 rows: BICPO-VLA and each host, as deployed.
 DELAY_ROWS = (("BICPO-VLA (DPO)", "bicpo"), ("flow matching, naive async", "flow-matching"), ("RTC", "rtc"),
               ("Legato", "legato"))  # fmt: skip
@@ -320,7 +343,7 @@ def run_table(number: int, robot: str, bundles: Path, *, episodes: int, seed: in
     if number in (1, 5):
         methods, missing = _methods(bundles, HANDOFF_ROWS)
         results = [run(m, delay="random") for m in methods]
-        figure = plot_handoffs(results, figures / f"{robot}_handoffs.png")
+        figure = plot_handoffs(results, figures / f"{robot}_handoffs.png", pairs=TRACE_PAIRS)
         parts.append(table(results))
         if missing:
             parts.append("Not built for this run: " + "; ".join(missing) + ".")
