@@ -63,11 +63,13 @@ ABLATIONS = {
 
 @dataclass(frozen=True)
 class Budget:
-    """A BICPO-VLA training budget: imitation and warm-up optimizer steps, peak learning rate."""
+    """A BICPO-VLA training budget: imitation and warm-up optimizer steps, peak learning rate,
+    and the proprio features of its layout (`PairLayout.proprio`)."""
 
     steps: int
     warmup_steps: int
     lr: float
+    proprio: str = "position"
 
 
 @dataclass(frozen=True)
@@ -77,7 +79,8 @@ class PipelineConfig:
     Attributes:
         demonstrations: scripted-expert episodes attempted (failed ones are dropped).
         bicpo: the main BICPO-VLA budget.
-        host_steps, host_lr: imitation budget of the flow-matching host and of Legato.
+        host_steps, host_lr: imitation budget of the flow-matching host and of Legato (with the
+            main budget's proprio features).
         batch_size, size: shared by every imitation run.
         dpo_episodes: episodes of 160 cycles whose requests each preference stage records.
         dpo_steps: optimizer steps of every DPO and SFT run.
@@ -99,7 +102,7 @@ class PipelineConfig:
     workers: int = 2
     legato: bool = True
     ablations: bool = True
-    ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4)
+    ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4, proprio="position_velocity")
     candidates: CandidateConfig = CandidateConfig()
 
 
@@ -132,12 +135,13 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
     if not _done(bundles / "bicpo-warmup"):
         budget = config.bicpo
         written = train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
-                        lr=budget.lr, **kwargs)  # fmt: skip
+                        lr=budget.lr, proprio=budget.proprio, **kwargs)  # fmt: skip
         shutil.copytree(written["imitation"], bundles / "bicpo-imitation", dirs_exist_ok=True)
         shutil.copytree(written["warmup"], bundles / "bicpo-warmup", dirs_exist_ok=True)
     for kind in ("flow-matching", "legato") if config.legato else ("flow-matching",):
         if not _done(bundles / kind):
-            host = train(kind, robot, data, out / kind, steps=config.host_steps, lr=config.host_lr, **kwargs)["imitation"]
+            host = train(kind, robot, data, out / kind, steps=config.host_steps, lr=config.host_lr,
+                         proprio=config.bicpo.proprio, **kwargs)["imitation"]  # fmt: skip
             shutil.copytree(host, bundles / kind, dirs_exist_ok=True)
     fm = load_bundle(bundles / "flow-matching", robot=robot)
     save_bundle(bundles / "rtc", robot=robot, kind="rtc", policy=fm.policy, tokenizer=fm.tokenizer,
@@ -208,7 +212,8 @@ def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, co
         run = out / "ablations" / name
         if not _done(run / "final"):
             train("bicpo", robot, data, run, steps=budget.steps, warmup_steps=budget.warmup_steps, lr=budget.lr,
-                  variant=variant, seed=seed, batch_size=config.batch_size, size=config.size)  # fmt: skip
+                  proprio=budget.proprio, variant=variant, seed=seed, batch_size=config.batch_size,
+                  size=config.size)  # fmt: skip
         if name == "full" and not _done(bundles / "ablation-no-bicpo"):
             shutil.copytree(run / "final", bundles / "ablation-no-bicpo", dirs_exist_ok=True)
         if not _done(bundles / f"ablation-{name}"):
@@ -233,7 +238,8 @@ def main() -> None:
     parser.add_argument("--no-ablations", action="store_true", help="skip table 4's variants")
     args = parser.parse_args()
     config = dataclasses.replace(
-        defaults, demonstrations=args.demonstrations, bicpo=Budget(args.steps, args.warmup_steps, args.lr),
+        defaults, demonstrations=args.demonstrations,
+        bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr),
         host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, legato=not args.no_legato,
         ablations=not args.no_ablations,
     )  # fmt: skip

@@ -127,3 +127,19 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
         for name in ("visual", "visual_mask", "proprio", "executed", "history_mask", "instruction"):
             np.testing.assert_allclose(getattr(requests, name)[j], getattr(pairs, name)[cycle], atol=1e-5, err_msg=name)
         np.testing.assert_allclose(requests.handoff[j], pairs.handoff[cycle], atol=1e-5)
+
+
+def test_history_dropout_cuts_the_history_to_the_request_step(dataset, panda):
+    layout = PairLayout(history=3, stride=4, delays=(3,))
+    normalizer = Normalizer.from_stats(dataset.stats, "task")
+    pairs = build_pairs(dataset, panda, suite_tokenizer("panda"), normalizer, layout, n_objects=MAX_OBJECTS)
+    full = pairs.sampler()(torch.Generator().manual_seed(0), 64)
+    cut = pairs.sampler(history_dropout=1.0)(torch.Generator().manual_seed(0), 64)
+    half = pairs.sampler(history_dropout=0.5)(torch.Generator().manual_seed(0), 64)
+    assert full.history_mask[:, :-1].any() and torch.equal(cut.history_mask[:, -1], full.history_mask[:, -1])
+    assert not cut.history_mask[:, :-1].any() and not cut.visual_mask[:, :-1].any()
+    assert torch.equal(cut.visual_mask[:, -1], full.visual_mask[:, -1]) and torch.equal(cut.target, full.target)
+    dropped = ~half.history_mask[:, :-1].any(dim=1) & full.history_mask[:, :-1].any(dim=1)
+    assert 10 < int(dropped.sum()) < 54  # about half of the 64
+    with pytest.raises(PairError, match="history_dropout"):
+        pairs.sampler(history_dropout=1.5)

@@ -20,6 +20,7 @@ Actions are task-space (controllers.ik layout) or joint-space, by `PairLayout.ac
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass
 from typing import Literal
@@ -158,12 +159,27 @@ class Pairs:
         t = {name: torch.from_numpy(np.ascontiguousarray(getattr(self, name)[index])) for name in _FIELDS}
         return PolicyBatch(**t)
 
-    def sampler(self):
-        """A trainer batch source: (generator, batch_size) -> PolicyBatch of random pairs."""
+    def sampler(self, history_dropout: float = 0.0):
+        """A trainer batch source: (generator, batch_size) -> PolicyBatch of random pairs.
+
+        history_dropout: the share of sampled pairs whose history is cut to its last step (the
+        request's own observation; the earlier steps masked as at an episode's start), so that
+        the policy learns to read the behavior from the instruction and the scene, not only
+        from the motion its history shows."""
+        if not 0.0 <= history_dropout <= 1.0:
+            raise PairError(f"history_dropout = {history_dropout}, expected a share in [0, 1]")
 
         def sample(generator: torch.Generator, batch_size: int) -> PolicyBatch:
             index = torch.randint(len(self), (batch_size,), generator=generator).numpy()
-            return self.batch(index)
+            batch = self.batch(index)
+            if history_dropout == 0.0:
+                return batch
+            cut = torch.rand(batch_size, generator=generator) < history_dropout  # (B,)
+            keep = torch.ones_like(batch.history_mask)
+            keep[cut, :-1] = False
+            return dataclasses.replace(
+                batch, history_mask=batch.history_mask & keep, visual_mask=batch.visual_mask & keep[..., None]
+            )
 
         return sample
 

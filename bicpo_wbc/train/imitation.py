@@ -120,12 +120,14 @@ def train(
     warmup_steps: int | None = None,
     variant: dict | None = None,
     proprio: str = "position_velocity",
+    history_dropout: float = 0.0,
 ) -> dict[str, Path]:
     """Train `kind` on the demonstrations in `data`; returns the written bundle folders.
 
     For BICPO-VLA, `warmup_steps` (default `steps`) sets the warm-up stage's budget, `variant`
     overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio features
-    (`PairLayout.proprio`), and an imitation bundle already in `out/imitation` is continued
+    (`PairLayout.proprio`), `history_dropout` the share of training pairs seen with their
+    history cut to the request's step (`Pairs.sampler`), and an imitation bundle already in `out/imitation` is continued
     from instead of trained again."""
     torch.manual_seed(seed)
     robot = robots.load_robot(robot_name)
@@ -159,7 +161,7 @@ def train(
             checkpoint_every=stage_steps,
             progress=progress,
         )
-        Trainer(policy, view(train_pairs).sampler(), view(val_pairs).batches(batch_size), config).fit()
+        Trainer(policy, view(train_pairs).sampler(history_dropout), view(val_pairs).batches(batch_size), config).fit()
         bundle_dir = out / ("imitation" if name == "imitation" and kind == "bicpo" else "final")
         written[name] = save_bundle(
             bundle_dir,
