@@ -64,12 +64,14 @@ ABLATIONS = {
 @dataclass(frozen=True)
 class Budget:
     """A BICPO-VLA training budget: imitation and warm-up optimizer steps, peak learning rate,
-    and the proprio features of its layout (`PairLayout.proprio`)."""
+    the proprio features of its layout (`PairLayout.proprio`) and its history dropout
+    (`Pairs.sampler`)."""
 
     steps: int
     warmup_steps: int
     lr: float
     proprio: str = "position"
+    history_dropout: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -135,7 +137,8 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
     if not _done(bundles / "bicpo-warmup"):
         budget = config.bicpo
         written = train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
-                        lr=budget.lr, proprio=budget.proprio, **kwargs)  # fmt: skip
+                        lr=budget.lr, proprio=budget.proprio, history_dropout=budget.history_dropout,
+                        **kwargs)  # fmt: skip
         shutil.copytree(written["imitation"], bundles / "bicpo-imitation", dirs_exist_ok=True)
         shutil.copytree(written["warmup"], bundles / "bicpo-warmup", dirs_exist_ok=True)
     for kind in ("flow-matching", "legato") if config.legato else ("flow-matching",):
@@ -212,8 +215,8 @@ def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, co
         run = out / "ablations" / name
         if not _done(run / "final"):
             train("bicpo", robot, data, run, steps=budget.steps, warmup_steps=budget.warmup_steps, lr=budget.lr,
-                  proprio=budget.proprio, variant=variant, seed=seed, batch_size=config.batch_size,
-                  size=config.size)  # fmt: skip
+                  proprio=budget.proprio, history_dropout=budget.history_dropout, variant=variant, seed=seed,
+                  batch_size=config.batch_size, size=config.size)  # fmt: skip
         if name == "full" and not _done(bundles / "ablation-no-bicpo"):
             shutil.copytree(run / "final", bundles / "ablation-no-bicpo", dirs_exist_ok=True)
         if not _done(bundles / f"ablation-{name}"):
