@@ -29,7 +29,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import pyarrow as pa
@@ -298,13 +298,14 @@ def request_pairs(dataset: Dataset, *, horizon: int, delays: tuple[int, ...], hi
 
 
 def generate_episodes(
-    make_episode: Callable[[int], Episode],
-    seeds: list[int],
+    make_episode: Callable[[Any], Episode],
+    seeds: list,
     *,
     workers: int | None = None,
     progress: bool = True,
 ) -> list[Episode]:
-    """Run `make_episode(seed)` for every seed, in parallel processes, with a progress bar.
+    """Run `make_episode(seed)` for every seed (an int, or e.g. a (scene, variant) tuple), in
+    parallel processes, with a progress bar.
 
     `make_episode` must be a module-level function (it is sent to worker processes). The result
     is in seed order whatever the workers' timing, so a dataset is reproducible from its seeds.

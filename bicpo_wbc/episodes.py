@@ -20,8 +20,10 @@ control cycle t:
     servo_*       the servo setpoint state at the start of cycle t (before `execute`), (n,) each;
                   rolling it through action[t : t+k] gives the recorded servo state at t + k.
 
-`make_expert_episode(seed, suite)` records one scripted-expert demonstration; it is a
-module-level function, so `bicpo_wbc.data.generate_episodes` can run it in worker processes.
+`make_expert_episode(seed, suite)` records one scripted-expert demonstration, and
+`make_scene_instruction_episode((seed, variant), suite)` one of several instructions in the same
+scene; they are module-level functions, so `bicpo_wbc.data.generate_episodes` can run them in
+worker processes.
 """
 
 from __future__ import annotations
@@ -269,13 +271,25 @@ EXPERT_SECONDS = {"panda": 25.0, "aloha": 45.0}
 
 
 def expert_episode(
-    seed: int, suite: str = "panda", kind: str | None = None, delay: int = 4, horizon: int = 8, record: bool = False
+    seed: int,
+    suite: str = "panda",
+    kind: str | None = None,
+    delay: int = 4,
+    horizon: int = 8,
+    record: bool = False,
+    instruction_seed: int | None = None,
 ) -> EpisodeResult:
     """One scripted-expert episode: reset the suite's scene with `seed`, draw an instruction (of
-    type `kind`, or any type as `sample_task` does), run it with delay k = `delay`."""
+    type `kind`, or any type as `sample_task` does), run it with delay k = `delay`.
+
+    instruction_seed: None draws the instruction from the scene's own generator; an integer
+        draws it (and the episode's randomness) from one seeded by (seed, instruction_seed), so
+        one scene can be demonstrated under several instructions."""
     scene, mapper = _workbench(suite)
     rng = np.random.default_rng(seed)
     scene.reset(rng)
+    if instruction_seed is not None:
+        rng = np.random.default_rng([seed, instruction_seed])
     task = sample_task(scene, rng) if kind is None else sample_task_of_kind(scene, rng, kind)
     return run_episode(
         scene, task, expert_factory(), mapper, FixedDelay(delay), horizon, EXPERT_SECONDS[suite], rng,
@@ -284,7 +298,19 @@ def expert_episode(
 
 
 def make_expert_episode(
-    seed: int, suite: str = "panda", kind: str | None = None, delay: int = 4, horizon: int = 8
+    seed: int,
+    suite: str = "panda",
+    kind: str | None = None,
+    delay: int = 4,
+    horizon: int = 8,
+    instruction_seed: int | None = None,
 ) -> Episode:
     """A recorded scripted-expert demonstration (for `bicpo_wbc.data.generate_episodes`)."""
-    return expert_episode(seed, suite, kind, delay, horizon, record=True).episodes[0]
+    return expert_episode(seed, suite, kind, delay, horizon, record=True, instruction_seed=instruction_seed).episodes[0]
+
+
+def make_scene_instruction_episode(seeds: tuple[int, int], suite: str = "panda") -> Episode:
+    """A recorded demonstration of scene `seeds[0]` under its instruction variant `seeds[1]`
+    (0: the scene's own instruction, as `make_expert_episode`; others: `instruction_seed`)."""
+    scene_seed, variant = seeds
+    return make_expert_episode(scene_seed, suite, instruction_seed=variant or None)

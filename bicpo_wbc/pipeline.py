@@ -37,7 +37,7 @@ import numpy as np
 
 import robots
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
-from bicpo_wbc.episodes import make_expert_episode
+from bicpo_wbc.episodes import make_scene_instruction_episode
 from bicpo_wbc.train.bundle import load_bundle, save_bundle, save_derived
 from bicpo_wbc.train.candidates import CandidateConfig
 from bicpo_wbc.train.imitation import ModelSize, train
@@ -80,6 +80,9 @@ class PipelineConfig:
 
     Attributes:
         demonstrations: scripted-expert episodes attempted (failed ones are dropped).
+        instructions_per_scene: instructions each demonstrated scene is recorded under: the same
+            start with different targets is what makes a policy read the instruction instead of
+            the motion its history shows.
         bicpo: the main BICPO-VLA budget.
         host_steps, host_lr: imitation budget of the flow-matching host and of Legato (with the
             main budget's proprio features).
@@ -93,7 +96,8 @@ class PipelineConfig:
         candidates: how preference pairs are drawn and ranked (its seed is replaced by the run's).
     """
 
-    demonstrations: int = 240
+    demonstrations: int = 720
+    instructions_per_scene: int = 3
     bicpo: Budget = Budget(steps=6000, warmup_steps=1500, lr=1e-3)
     host_steps: int = 3000
     host_lr: float = 1e-3
@@ -108,10 +112,15 @@ class PipelineConfig:
     candidates: CandidateConfig = CandidateConfig()
 
 
-def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int) -> Path:
-    """Record `count` scripted-expert episodes (successful ones kept) into `out`."""
-    seeds = [seed * 1_000_003 + i for i in range(count)]
-    make = functools.partial(make_expert_episode, suite=robot)
+def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int, instructions_per_scene: int = 1) -> Path:
+    """Record `count` scripted-expert episodes (successful ones kept) into `out`: count /
+    instructions_per_scene scenes, each demonstrated under that many instructions (its own and
+    variants drawn by `make_scene_instruction_episode`)."""
+    if instructions_per_scene < 1:
+        raise ValueError(f"instructions_per_scene = {instructions_per_scene}, expected >= 1")
+    scenes = -(-count // instructions_per_scene)
+    seeds = [(seed * 1_000_003 + i, v) for i in range(scenes) for v in range(instructions_per_scene)][:count]
+    make = functools.partial(make_scene_instruction_episode, suite=robot)
     episodes = [e for e in generate_episodes(make, seeds, workers=workers) if e.success]
     if not episodes:
         raise RuntimeError(f"no scripted-expert episode of {robot} succeeded")
@@ -131,7 +140,7 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
     start = time.perf_counter()
     data = out / "demos"
     if not (data / "meta" / "info.json").is_file():
-        demonstrations(robot, data, config.demonstrations, seed, config.workers)
+        demonstrations(robot, data, config.demonstrations, seed, config.workers, config.instructions_per_scene)
     print(f"demonstrations: {len(load_dataset(data, with_stats=False).episodes)} episodes ({time.perf_counter() - start:.0f} s)")
     kwargs = dict(seed=seed, batch_size=config.batch_size, size=config.size)
     if not _done(bundles / "bicpo-warmup"):

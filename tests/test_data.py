@@ -92,3 +92,16 @@ def test_bad_datasets_name_the_file(tmp_path):
     broken.action[2, 0] = np.nan
     with pytest.raises(DatasetError, match="action has non-finite"):
         write_dataset(tmp_path / "bad", [broken], robot="panda", fps=20.0)
+
+
+def test_one_scene_is_demonstrated_under_several_instructions():
+    from bicpo_wbc.episodes import make_expert_episode, make_scene_instruction_episode
+
+    own, first, second = (make_scene_instruction_episode((5, v)) for v in (0, 1, 2))
+    reference = make_expert_episode(5)
+    assert own.instruction == reference.instruction and np.array_equal(own.action, reference.action)
+    for variant in (first, second):  # the same start, another draw of the instruction
+        np.testing.assert_array_equal(variant.objects[0], own.objects[0])
+        np.testing.assert_array_equal(variant.state[0], own.state[0])
+    assert len({own.instruction, first.instruction, second.instruction}) > 1
+    assert all(e.success and e.seed == 5 for e in (own, first, second))
