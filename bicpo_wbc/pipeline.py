@@ -85,7 +85,7 @@ class PipelineConfig:
             the motion its history shows.
         bicpo: the main BICPO-VLA budget.
         host_steps, host_lr: imitation budget of the flow-matching host and of Legato (with the
-            main budget's proprio features).
+            main budget's proprio features and history dropout).
         batch_size, size: shared by every imitation run.
         dpo_episodes: episodes of 160 cycles whose requests each preference stage records.
         dpo_steps: optimizer steps of every DPO and SFT run.
@@ -98,7 +98,7 @@ class PipelineConfig:
 
     demonstrations: int = 720
     instructions_per_scene: int = 3
-    bicpo: Budget = Budget(steps=6000, warmup_steps=1500, lr=1e-3)
+    bicpo: Budget = Budget(steps=6000, warmup_steps=1500, lr=1e-3, history_dropout=0.3)
     host_steps: int = 3000
     host_lr: float = 1e-3
     batch_size: int = 64
@@ -153,7 +153,8 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
     for kind in ("flow-matching", "legato") if config.legato else ("flow-matching",):
         if not _done(bundles / kind):
             host = train(kind, robot, data, out / kind, steps=config.host_steps, lr=config.host_lr,
-                         proprio=config.bicpo.proprio, **kwargs)["imitation"]  # fmt: skip
+                         proprio=config.bicpo.proprio, history_dropout=config.bicpo.history_dropout,
+                         **kwargs)["imitation"]  # fmt: skip
             shutil.copytree(host, bundles / kind, dirs_exist_ok=True)
     fm = load_bundle(bundles / "flow-matching", robot=robot)
     save_bundle(bundles / "rtc", robot=robot, kind="rtc", policy=fm.policy, tokenizer=fm.tokenizer,
@@ -240,9 +241,12 @@ def main() -> None:
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--demonstrations", type=int, default=defaults.demonstrations)
+    parser.add_argument("--instructions-per-scene", type=int, default=defaults.instructions_per_scene)
     parser.add_argument("--steps", type=int, default=defaults.bicpo.steps, help="BICPO-VLA imitation steps")
     parser.add_argument("--warmup-steps", type=int, default=defaults.bicpo.warmup_steps)
     parser.add_argument("--lr", type=float, default=defaults.bicpo.lr, help="BICPO-VLA peak learning rate")
+    parser.add_argument("--proprio", choices=["position", "position_velocity"], default=defaults.bicpo.proprio)
+    parser.add_argument("--history-dropout", type=float, default=defaults.bicpo.history_dropout)
     parser.add_argument("--host-steps", type=int, default=defaults.host_steps)
     parser.add_argument("--host-lr", type=float, default=defaults.host_lr)
     parser.add_argument("--dpo-steps", type=int, default=defaults.dpo_steps)
@@ -250,8 +254,9 @@ def main() -> None:
     parser.add_argument("--no-ablations", action="store_true", help="skip table 4's variants")
     args = parser.parse_args()
     config = dataclasses.replace(
-        defaults, demonstrations=args.demonstrations,
-        bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr),
+        defaults, demonstrations=args.demonstrations, instructions_per_scene=args.instructions_per_scene,
+        bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,
+                                  proprio=args.proprio, history_dropout=args.history_dropout),
         host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, legato=not args.no_legato,
         ablations=not args.no_ablations,
     )  # fmt: skip
