@@ -335,7 +335,8 @@ def run_table(number: int, robot: str, bundles: Path, *, episodes: int, seed: in
     if number not in TABLE_TITLES:
         raise ValueError(f"table {number}: known tables are {sorted(TABLE_TITLES)}")
     bundle_flag = "--aloha-bundles" if number == 5 else "--bundles"
-    command = f"python -m bicpo_wbc.evaluate --tables {number} {bundle_flag} {bundles} --episodes {episodes} --seed {seed}"
+    shown = bundles.resolve().relative_to(Path.cwd()) if bundles.resolve().is_relative_to(Path.cwd()) else bundles
+    command = f"python -m bicpo_wbc.evaluate --tables {number} {bundle_flag} {shown} --episodes {episodes} --seed {seed}"
     if number != 5:
         command += f" --robot {robot}"
     parts = [f"### Table {number}. {TABLE_TITLES[number]}", f"Command: `{command}`"]
