@@ -195,19 +195,10 @@ class Pairs:
         return pick(order[cut:]), pick(order[:cut])
 
 
-_FIELDS = (
-    "instruction",
-    "instruction_mask",
-    "visual",
-    "visual_mask",
-    "proprio",
-    "executed",
-    "history_mask",
-    "handoff",
-    "prefix",
-    "delay",
-    "target",
-)
+#: The PolicyBatch inputs of one request (everything but the training target), in field order.
+INPUT_FIELDS = ("instruction", "instruction_mask", "visual", "visual_mask", "proprio", "executed", "history_mask",
+                "handoff", "prefix", "delay")  # fmt: skip
+_FIELDS = (*INPUT_FIELDS, "target")
 
 
 def history_steps(request: int, layout: PairLayout) -> tuple[np.ndarray, np.ndarray]:

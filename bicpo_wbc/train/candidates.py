@@ -33,7 +33,7 @@ from bicpo_wbc.costs import continuation_costs, prefer
 from bicpo_wbc.executor import AsyncExecutor, ChunkRequest, RandomDelay
 from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
 from bicpo_wbc.sim import make_scene, sample_task
-from bicpo_wbc.train.batches import Normalizer
+from bicpo_wbc.train.batches import INPUT_FIELDS, Normalizer
 from bicpo_wbc.train.bundle import Bundle
 from controllers.ik import ChunkIK
 from controllers.safety import Clamp, InvalidChunkError, InvalidSeedError
@@ -42,9 +42,6 @@ from policies.base import ChunkPolicy, PolicyBatch
 REQUESTS_FORMAT = "bicpo-wbc-requests/1"
 PAIRS_FORMAT = "bicpo-wbc-preference-pairs/1"
 
-#: The PolicyBatch fields a request stores (its `target` is None: requests have no ground truth).
-_BATCH_FIELDS = ("instruction", "instruction_mask", "visual", "visual_mask", "proprio", "executed",
-                 "history_mask", "handoff", "prefix", "delay")  # fmt: skip
 #: Seed streams (the second SeedSequence key): candidate noise, energy draws, episode sampling.
 _NOISE_STREAM, _ENERGY_STREAM, _EPISODE_STREAM = 0, 1, 2
 
@@ -155,7 +152,7 @@ class RequestBuffer:
 
     def batch(self, index: np.ndarray) -> PolicyBatch:
         """The requests at `index` (B,) as a PolicyBatch (torch), target None."""
-        rows = {k: np.ascontiguousarray(getattr(self, k)[index]) for k in _BATCH_FIELDS}
+        rows = {k: np.ascontiguousarray(getattr(self, k)[index]) for k in INPUT_FIELDS}
         return PolicyBatch(**{k: torch.from_numpy(v) for k, v in rows.items()})
 
     def skip(self, index: int) -> int:
@@ -206,7 +203,7 @@ class RecordingSource(PolicySource):
             k = request.outgoing.shape[0]
             raise CandidateError(f"delay k = {k}: the costs need the last two outgoing commands (k >= 2)")
         batch = super().batch(request)
-        row = {k: getattr(batch, k)[0].numpy() for k in _BATCH_FIELDS}
+        row = {k: getattr(batch, k)[0].numpy() for k in INPUT_FIELDS}
         row.update(outgoing=request.outgoing[-2:], handoff_q=request.handoff.handoff.q, cycle=np.int64(request.cycle),
                    episode=np.int64(self.episode))  # fmt: skip
         self._rows.append(row)
