@@ -208,7 +208,11 @@ def preference_stage(
     replay = build_pairs(load_dataset(data), robots.load_robot(robot), bundle.tokenizer, bundle.normalizer,
                          bundle.layout, n_objects=MAX_OBJECTS)  # fmt: skip
     energy = float(np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy])))
-    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=10.0 / max(energy, 1e-3), progress=False)
+    # BICPO-VLA generates with one expert evaluation per stage at tau = 1, the hosts integrate
+    # the whole path: each is preferred where its sampler reads the velocity (DPOConfig.tau_range).
+    tau_range = (1.0, 1.0) if bundle.kind == "bicpo" else (0.0, 1.0)
+    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=10.0 / max(energy, 1e-3), tau_range=tau_range,
+                    progress=False)  # fmt: skip
     save_derived(dpo_out, bundle, train_dpo(bundle.policy, pairs, requests, replay, dpo))
     if sft_out is not None:
         fresh = load_bundle(reference, robot=robot)

@@ -258,3 +258,12 @@ def test_recorded_requests_pairs_dpo_and_a_bundle_fit_together(panda_tokenizer, 
                        normalizer=normalizer, layout=layout)  # fmt: skip
     loaded = load_bundle(path, robot="panda", kind="bicpo")
     assert all(torch.equal(a, b) for a, b in zip(policy.state_dict().values(), loaded.policy.state_dict().values()))
+
+
+def test_energy_draws_keep_to_the_flow_times_asked_for():
+    like = torch.zeros(5, 16, 10)
+    draws = draw_energy_samples(64, like, torch.Generator().manual_seed(0), tau_range=(0.8, 1.0))
+    assert draws.tau.shape == (64, 5) and draws.tau.min() >= 0.8 and draws.tau.max() <= 1.0
+    assert torch.all(draw_energy_samples(3, like, torch.Generator().manual_seed(0), tau_range=(1.0, 1.0)).tau == 1.0)
+    with pytest.raises(DPOError, match="tau_range"):
+        DPOConfig(tau_range=(0.5, 0.2))

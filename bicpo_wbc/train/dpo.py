@@ -79,6 +79,11 @@ class DPOConfig:
         seed: each step s draws its pairs, energy draws and replay batch from a generator seeded
             from (seed, s).
         energy_draws: D, (tau, noise) draws averaged in every energy.
+        tau_range: the flow times of the draws, tau ~ U(tau_range). The default (0, 1) is the
+            expectation of eq:stage_energy over the whole path, right for a policy that samples
+            along it (the hosts' Euler steps). BICPO-VLA generates with one expert evaluation
+            per stage at tau = 1 (eq:coarse_stage), so only the energy near tau = 1 reaches its
+            chunks: (1, 1) prefers there.
         grad_clip: max global gradient norm, or None.
         progress: show a tqdm bar.
     """
@@ -91,6 +96,7 @@ class DPOConfig:
     batch_size: int = 32
     seed: int = 0
     energy_draws: int = 4
+    tau_range: tuple[float, float] = (0.0, 1.0)
     grad_clip: float | None = 1.0
     progress: bool = True
 
@@ -105,6 +111,8 @@ class DPOConfig:
                 raise DPOError(f"{name} = {getattr(self, name)}, expected >= 1")
         if not (np.isfinite(self.lr) and self.lr > 0):
             raise DPOError(f"lr = {self.lr}, expected finite and > 0")
+        if not 0.0 <= self.tau_range[0] <= self.tau_range[1] <= 1.0:
+            raise DPOError(f"tau_range = {self.tau_range}, expected 0 <= low <= high <= 1")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise DPOError(f"grad_clip = {self.grad_clip}, expected > 0 or None")
 
@@ -190,9 +198,12 @@ class EnergyDraws:
     noise: torch.Tensor
 
 
-def draw_energy_samples(draws: int, like: torch.Tensor, generator: torch.Generator) -> EnergyDraws:
-    """D draws tau ~ U(0, 1), noise ~ N(0, I) for chunks shaped like `like` (P, H, d_a)."""
-    tau = torch.rand((draws, like.shape[0]), generator=generator, dtype=like.dtype)
+def draw_energy_samples(
+    draws: int, like: torch.Tensor, generator: torch.Generator, tau_range: tuple[float, float] = (0.0, 1.0)
+) -> EnergyDraws:
+    """D draws tau ~ U(tau_range), noise ~ N(0, I) for chunks shaped like `like` (P, H, d_a)."""
+    low, high = tau_range
+    tau = low + (high - low) * torch.rand((draws, like.shape[0]), generator=generator, dtype=like.dtype)
     return EnergyDraws(tau=tau, noise=torch.randn((draws, *like.shape), generator=generator, dtype=like.dtype))
 
 
@@ -326,7 +337,7 @@ def _fit(
             generator = torch.Generator().manual_seed(seed)
             index = torch.randint(len(pairs), (config.batch_size,), generator=generator).numpy()
             batch = pair_batch(pairs, requests, index)
-            draws = draw_energy_samples(config.energy_draws, batch.preferred, generator)
+            draws = draw_energy_samples(config.energy_draws, batch.preferred, generator, config.tau_range)
             replay = replay_pairs.sampler()(generator, config.batch_size) if use_replay else None
             terms = step_loss(batch, draws, replay, generator)
             if not torch.isfinite(terms.total):
