@@ -71,7 +71,7 @@ class _Shadow:
     def __init__(self, expert, policy: PolicySource, bundle: Bundle, instruction: str, rows: dict, positions):
         self.alignment = expert.alignment
         self._expert, self._policy, self._bundle, self._rows = expert, policy, bundle, rows
-        self._alternatives = recolored(instruction)
+        self._instruction, self._alternatives = instruction, recolored(instruction)
         self._positions = positions  # the task-space columns of every arm's x, y, z
 
     def _last_position(self, batch, instruction: str) -> np.ndarray:
@@ -92,7 +92,7 @@ class _Shadow:
         error = np.linalg.norm((chunk[start : start + n] - expert[:n])[:, self._positions].reshape(n, -1, 3), axis=-1)
         self._rows["shadow"].append(float(error.mean()))
         if self._alternatives:
-            base = self._last_position(batch, self._rows["instruction"])
+            base = self._last_position(batch, self._instruction)
             shifts = [np.linalg.norm((self._last_position(batch, text) - base).reshape(-1, 3), axis=-1).mean()
                       for text in self._alternatives]  # fmt: skip
             self._rows["shift"].append(float(np.mean(shifts)))
@@ -117,7 +117,6 @@ def diagnose(bundle: Bundle, robot: str, *, episodes: int, seed: int = 0) -> Dia
         rng = np.random.default_rng([seed, i])
         scene.reset(rng)
         task = sample_task(scene, rng)
-        rows["instruction"] = task.instruction
 
         def factory(scene, task, rng, i=i):
             policy = bundle_source(bundle, scene, task.instruction, seed=i)
