@@ -13,10 +13,8 @@ from __future__ import annotations
 
 import argparse
 import platform
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 import robots
@@ -25,6 +23,7 @@ from bicpo_wbc.train.bundle import load_bundle
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 from policies.base import PolicyBatch
 from policies.rtc import RTCConfig, RTCSampler
+from timing import median_seconds
 
 
 def _batch(robot, layout, tokenizer, batch_size: int, d_a: int, generator: torch.Generator) -> PolicyBatch:
@@ -44,16 +43,6 @@ def _batch(robot, layout, tokenizer, batch_size: int, d_a: int, generator: torch
         delay=torch.full((batch_size,), 4),
         target=rand(batch_size, H, d_a),
     )
-
-
-def _median(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def main() -> None:
@@ -86,7 +75,7 @@ def main() -> None:
             with torch.no_grad():
                 policy.sample(policy.condition(one), generator=generator)
 
-        latency = _median(infer, args.repeats)
+        latency = median_seconds(infer, args.repeats)
         base = base or latency
         train_rate = "-"
         if kind != "rtc":
@@ -100,7 +89,7 @@ def main() -> None:
                 loss.backward()
                 optimizer.step()
 
-            train_rate = f"{64 / _median(step, max(3, args.repeats // 5)):.0f}"
+            train_rate = f"{64 / median_seconds(step, max(3, args.repeats // 5)):.0f}"
         print(f"{kind:14s} {latency * 1e3:7.1f}ms {latency / base:8.2f}x {train_rate:>16s}")
 
 

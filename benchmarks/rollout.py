@@ -14,22 +14,13 @@ from __future__ import annotations
 
 import argparse
 import platform
-import time
 
 import numpy as np
 
 import robots
 from bicpo_wbc.rollout import HandoffRollout
 from controllers.servo import MujocoServo
-
-
-def _median_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+from timing import median_seconds
 
 
 def main() -> None:
@@ -58,9 +49,9 @@ def main() -> None:
             for command in commands:
                 servo.execute(command)
 
-        t_roll = _median_seconds(lambda: rollout.roll(start_state, commands), args.repeats)
-        t_sim = _median_seconds(simulate, max(args.repeats // 10, 5))
-        t_fk = _median_seconds(lambda: robot.fk(q0), args.repeats * 5)
+        t_roll = median_seconds(lambda: rollout.roll(start_state, commands), args.repeats, warm_up=False)
+        t_sim = median_seconds(simulate, max(args.repeats // 10, 5), warm_up=False)
+        t_fk = median_seconds(lambda: robot.fk(q0), args.repeats * 5, warm_up=False)
         print(f"{name:6s} {stream:7s} {t_roll * 1e6:8.0f}us {t_sim * 1e3:9.2f}ms {t_sim / t_roll:11.1f}x {t_fk * 1e6:6.1f}us")
 
 
