@@ -35,7 +35,7 @@ def _batch(robot, layout, tokenizer, batch_size: int, d_a: int, generator: torch
         instruction_mask=mask,
         visual=rand(batch_size, T, 8, 24),
         visual_mask=torch.ones(batch_size, T, 8, dtype=torch.bool),
-        proprio=rand(batch_size, T, 2 * n),
+        proprio=rand(batch_size, T, layout.proprio_dim(n)),
         executed=rand(batch_size, T, n),
         history_mask=torch.ones(batch_size, T, dtype=torch.bool),
         handoff=rand(batch_size, 6 * n),
@@ -54,16 +54,17 @@ def main() -> None:
     robot = robots.load_robot(args.robot)
     tokenizer = suite_tokenizer(args.robot)
     generator = torch.Generator().manual_seed(0)
-    policies = {}
+    policies, layouts = {}, {}
     for kind in ("bicpo", "flow-matching", "legato"):
-        layout = PairLayout(alignment="handoff" if kind == "bicpo" else "request")
         if args.bundles is not None:
-            policies[kind] = load_bundle(args.bundles / kind, robot=args.robot).policy
-        else:
-            policies[kind] = make_policy(kind, robot, layout, tokenizer, ModelSize())
+            bundle = load_bundle(args.bundles / kind, robot=args.robot)
+            policies[kind], layouts[kind] = bundle.policy, bundle.layout
+        else:  # the pipeline's layout
+            layouts[kind] = PairLayout(alignment="handoff" if kind == "bicpo" else "request", proprio="position")
+            policies[kind] = make_policy(kind, robot, layouts[kind], tokenizer, ModelSize())
     policies["rtc"] = RTCSampler(policies["flow-matching"], RTCConfig(execution_horizon=8))
     d_a = policies["bicpo"].config.action_dim
-    layout = PairLayout()
+    layout = layouts["bicpo"]  # every policy reads the same inputs; only their alignment differs
     one = _batch(robot, layout, tokenizer, 1, d_a, generator)
     print(f"machine: {platform.machine()}, torch {torch.__version__}, threads {torch.get_num_threads()}")
     print(f"{'policy':14s} {'latency':>9s} {'vs BICPO':>9s} {'train samples/s':>16s}")
