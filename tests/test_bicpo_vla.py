@@ -18,7 +18,8 @@ from policies.bicpo_vla import (
     TimeSplit,
     haar_matrix,
 )
-from policies.encoders import EncoderError, ImageTokenizer, ObjectTokenizer, WordTokenizer
+from policies.bicpo_vla.behavior import VisualSelector
+from policies.encoders import EncoderError, ImageTokenizer, ObjectTokenizer, WordTokenizer, masked_mean
 
 TINY = BicpoConfig(
     d_model=32, n_heads=2, horizon=8, action_dim=3, n_channels=2, d_v=5, d_p=4, d_l=16, vocab_size=12,
@@ -175,9 +176,10 @@ def pad(batch: PolicyBatch, g: torch.Generator, words: int = 3, objects: int = 2
     )
 
 
+@pytest.mark.parametrize("pool", ["attention", "mean"])
 @pytest.mark.parametrize("entry", ["visual_query", "query_fusion", "memory_fusion"])
-def test_padding_does_not_change_the_output(entry):
-    config = dataclasses.replace(TINY, instruction_entry=entry)
+def test_padding_does_not_change_the_output(entry, pool):
+    config = dataclasses.replace(TINY, instruction_entry=entry, visual_pool=pool)
     model, batch = make_model(config), make_batch(config, gen())
     with torch.no_grad():
         model.generator.W_g.weight.normal_()
@@ -312,6 +314,55 @@ def test_instruction_entry_decides_where_language_reaches(entry, routing, expect
     assert (model.router is not None) == (entry == "visual_query" and routing)
     assert (model.language is not None) == (entry != "visual_query" or routing)
     assert instruction_effect(model, make_batch(config, gen())) == expected
+
+
+def named_object_task(g: torch.Generator, batch: int = 64, objects: int = 4, colors: int = 4):
+    """Scenes of differently colored objects at random xy, features [xy; one-hot color]
+    (B, 1, N, 2 + colors); a one-word instruction naming one object's color (B,); the target is
+    that object's xy (B, 2)."""
+    color = torch.stack([torch.randperm(colors, generator=g)[:objects] for _ in range(batch)])
+    xy = torch.rand(batch, objects, 2, generator=g) * 2 - 1
+    features = torch.cat([xy, torch.nn.functional.one_hot(color, colors).float()], dim=-1)[:, None]
+    named = torch.randint(0, objects, (batch,), generator=g)
+    rows = torch.arange(batch)
+    return features, color[rows, named], xy[rows, named]
+
+
+@pytest.mark.parametrize("pool", ["attention", "mean"])
+def test_only_the_selector_reads_out_the_named_objects_position(pool):
+    """Which object the instruction names is a match between a word and an object's color: the
+    selector's instruction-reading queries learn it in a few hundred steps; the masked mean has
+    blurred the objects together before the instruction can pick one."""
+    torch.manual_seed(0)
+    d = 32
+    embed, words, head = torch.nn.Linear(6, d), torch.nn.Embedding(4, d), torch.nn.Linear(d, 2)
+    selector = VisualSelector(d, n_heads=2, n_queries=1)
+    modules = torch.nn.ModuleList([embed, words, head, selector])
+
+    def predict(features, word):
+        tokens, language = embed(features), words(word)[:, None]
+        mask = torch.ones(tokens.shape[:3], dtype=torch.bool)
+        if pool == "attention":
+            pooled = selector(tokens, mask, language, torch.ones(len(word), 1, dtype=torch.bool))
+        else:
+            pooled = torch.relu(masked_mean(tokens, mask) + language)
+        return head(pooled[:, 0])
+
+    optimizer = torch.optim.Adam(modules.parameters(), lr=3e-3)
+    g = gen(1)
+    for _ in range(300):
+        features, word, target = named_object_task(g)
+        loss = (predict(features, word) - target).square().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    features, word, target = named_object_task(gen(2), batch=512)
+    with torch.no_grad():
+        error = (predict(features, word) - target).square().mean().item()
+    if pool == "attention":
+        assert error < 0.01
+    else:
+        assert error > 0.1  # xy is uniform on [-1, 1]^2: guessing gives 1/3 per axis
 
 
 def test_image_path_runs_end_to_end():

@@ -1,7 +1,8 @@
 """Behavior identification: instruction routing, history encoder, memory and prior.
 
-eq:visual_query (InstructionRouter), eq:behavior_state (HistoryEncoder), the long-horizon memory
-m_r (BehaviorMemory) and eq:prior (PriorDecoder).
+eq:visual_query (InstructionRouter), the per-step selection of routed visual evidence
+(VisualSelector), eq:behavior_state (HistoryEncoder), the long-horizon memory m_r
+(BehaviorMemory) and eq:prior (PriorDecoder).
 """
 
 from __future__ import annotations
@@ -33,20 +34,78 @@ class InstructionRouter(nn.Module):
         return routed.reshape(b, t, n, d)
 
 
+class VisualSelector(nn.Module):
+    """One vector per step from its routed visual tokens: attention pooling by a few queries.
+
+    A mean over the tokens would blur the scene's objects together, and with them the position of
+    the object the instruction names; instead `n_queries` learned queries attend over each step's
+    tokens (with the padding mask) and their readouts are concatenated and projected to d. Under
+    the visual-query entry each query first reads the instruction, e_j + Attn(LN(e_j), L_b, L_b;
+    M_l), so that the match between a phrase ("the red block") and an object's token is one
+    attention score; without language the queries are the learned e_j alone.
+
+    visual (B, T, N_v, d) with mask (B, T, N_v), language (B, L, d) with mask (B, L) or None
+    -> (B, T, d).
+    """
+
+    def __init__(self, d_model: int, n_heads: int, n_queries: int):
+        super().__init__()
+        self.queries = nn.Parameter(0.02 * torch.randn(n_queries, d_model))
+        self.query_norm = nn.LayerNorm(d_model)
+        self.read_instruction = MaskedAttention(d_model, n_heads)
+        self.token_norm = nn.LayerNorm(d_model)
+        self.select = MaskedAttention(d_model, n_heads)
+        self.out = nn.Linear(n_queries * d_model, d_model)
+
+    def forward(
+        self,
+        visual: torch.Tensor,
+        visual_mask: torch.Tensor,
+        language: torch.Tensor | None = None,
+        language_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        b, t, n, d = visual.shape
+        queries = self.queries.expand(b, -1, -1)
+        if language is not None:
+            queries = queries + self.read_instruction(self.query_norm(queries), language, language_mask)
+        queries = queries.repeat_interleave(t, dim=0)  # (B T, n_queries, d)
+        tokens = self.token_norm(visual.reshape(b * t, n, d))
+        selected = self.select(queries, tokens, visual_mask.reshape(b * t, n))  # zero on steps without tokens
+        return self.out(selected.reshape(b, t, -1))
+
+
 class HistoryEncoder(nn.Module):
     """Causal history encoder B_phi over routed observations and executed commands
     (eq:behavior_state).
 
     Each step t becomes s_t = W_v pool(V~_t) + W_u u_{t-1} + W_p p_t (+ the pooled instruction
-    under query fusion); causal Mamba blocks run over s_1..s_T, and z_r is the last step.
+    under query fusion); causal Mamba blocks run over s_1..s_T, and z_r is the last step. pool is
+    the VisualSelector (visual_pool "attention", its projection playing W_v) or the masked mean
+    ("mean", with a linear W_v).
 
     Args:
-        d_model, n_channels, d_p, layers, d_state, expand, d_conv: see BicpoConfig.
+        d_model, n_heads, n_channels, d_p, layers, d_state, expand, d_conv, visual_pool,
+        visual_queries: see BicpoConfig.
     """
 
-    def __init__(self, d_model: int, n_channels: int, d_p: int, layers: int, d_state: int, expand: int, d_conv: int):
+    def __init__(
+        self,
+        d_model: int,
+        n_heads: int,
+        n_channels: int,
+        d_p: int,
+        layers: int,
+        d_state: int,
+        expand: int,
+        d_conv: int,
+        visual_pool: str,
+        visual_queries: int,
+    ):
         super().__init__()
-        self.visual = nn.Linear(d_model, d_model)
+        if visual_pool == "attention":
+            self.visual: nn.Module = VisualSelector(d_model, n_heads, visual_queries)
+        else:
+            self.visual = nn.Linear(d_model, d_model)
         self.command = nn.Linear(n_channels, d_model)
         self.proprio = nn.Linear(d_p, d_model)
         self.blocks = nn.ModuleList(MambaBlock(d_model, d_state, expand, d_conv) for _ in range(layers))
@@ -60,10 +119,17 @@ class HistoryEncoder(nn.Module):
         proprio: torch.Tensor,
         history_mask: torch.Tensor,
         fused: torch.Tensor | None = None,
+        language: torch.Tensor | None = None,
+        language_mask: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """visual (B, T, N_v, d) with mask (B, T, N_v), executed (B, T, n), proprio (B, T, d_p),
-        history_mask (B, T), fused (B, d) or None -> (z_r (B, d), per-step states (B, T, d))."""
-        s = self.visual(masked_mean(visual, visual_mask)) + self.command(executed) + self.proprio(proprio)
+        history_mask (B, T), fused (B, d) or None, language (B, L, d) with mask (B, L) for the
+        selector's queries or None -> (z_r (B, d), per-step states (B, T, d))."""
+        if isinstance(self.visual, VisualSelector):
+            pooled = self.visual(visual, visual_mask, language, language_mask)
+        else:
+            pooled = self.visual(masked_mean(visual, visual_mask))
+        s = pooled + self.command(executed) + self.proprio(proprio)
         if fused is not None:
             s = s + fused[:, None, :]
         for block in self.blocks:

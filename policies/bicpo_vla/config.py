@@ -29,6 +29,12 @@ class BicpoConfig:
         memory_slots: learned behavior-memory slots attended beside the history's states.
         mamba_layers, d_state, expand, d_conv: the causal Mamba history encoder.
         expert_layers: transformer blocks of the shared flow expert F_theta.
+        visual_pool: how the history encoder makes one vector of a step's routed visual tokens:
+            "attention" (VisualSelector: visual_queries queries, which read the instruction under
+            the visual-query entry, attend over the tokens) or "mean" (their masked mean; the
+            bundles trained before the selector existed).
+        visual_queries: the selector's queries (at least the number of objects an instruction
+            names: a target and a destination).
 
     Inputs:
         visual_encoder: "objects" (per-object float vectors, see `policies.encoders`) or "image"
@@ -69,6 +75,8 @@ class BicpoConfig:
     expand: int = 2
     d_conv: int = 4
     expert_layers: int = 2
+    visual_pool: Literal["attention", "mean"] = "attention"
+    visual_queries: int = 2
     visual_encoder: Literal["objects", "image"] = "objects"
     image_size: int = 64
     image_grid: int = 4
@@ -90,12 +98,14 @@ class BicpoConfig:
             raise BicpoConfigError(
                 f"instruction_entry={self.instruction_entry!r} is not one of visual_query, query_fusion, memory_fusion"
             )
+        if self.visual_pool not in ("attention", "mean"):
+            raise BicpoConfigError(f"visual_pool={self.visual_pool!r} is not 'attention' or 'mean'")
         if self.visual_encoder not in ("objects", "image"):
             raise BicpoConfigError(f"visual_encoder={self.visual_encoder!r} is not 'objects' or 'image'")
         if self.visual_encoder == "image" and self.d_v != 3 * self.image_size**2:
             s = self.image_size
             raise BicpoConfigError(f"d_v={self.d_v}: flattened {s}x{s} RGB frames need d_v={3 * s**2}")
-        positive = ("action_dim", "n_channels", "d_v", "d_p", "vocab_size", "history", "memory_slots")
+        positive = ("action_dim", "n_channels", "d_v", "d_p", "vocab_size", "history", "memory_slots", "visual_queries")
         for name in (*positive, "mamba_layers", "expert_layers"):
             if getattr(self, name) < 1:
                 raise BicpoConfigError(f"{name}={getattr(self, name)} must be >= 1")

@@ -70,7 +70,18 @@ class BicpoVLA(ChunkPolicy):
         self.language_norm = nn.LayerNorm(c.d_model) if c.language_used else None
         routes = c.instruction_entry == "visual_query" and c.instruction_routing
         self.router = InstructionRouter(c.d_model, c.n_heads) if routes else None
-        self.history = HistoryEncoder(c.d_model, c.n_channels, c.d_p, c.mamba_layers, c.d_state, c.expand, c.d_conv)
+        self.history = HistoryEncoder(
+            c.d_model,
+            c.n_heads,
+            c.n_channels,
+            c.d_p,
+            c.mamba_layers,
+            c.d_state,
+            c.expand,
+            c.d_conv,
+            c.visual_pool,
+            c.visual_queries,
+        )
         self.memory = BehaviorMemory(c.d_model, c.n_heads, c.memory_slots)
         self.prior = PriorDecoder(c.d_model, c.horizon, c.action_dim)
         self.handoff = HandoffProjector(c.n_channels, c.d_model) if c.use_handoff else None
@@ -82,7 +93,7 @@ class BicpoVLA(ChunkPolicy):
         c = self.config
         self._check_batch(batch)
         visual, visual_mask = self._visual(batch)
-        pooled = None
+        pooled = language = None
         if self.language is not None:
             features = self.language(batch.instruction, batch.instruction_mask)
             language = self.language_norm(self.W_l(features))  # eq:visual_query: L_b = LN(L W_l)
@@ -96,6 +107,8 @@ class BicpoVLA(ChunkPolicy):
             batch.proprio,
             batch.history_mask,
             fused=pooled if c.instruction_entry == "query_fusion" else None,
+            language=language if self.router is not None else None,
+            language_mask=batch.instruction_mask,
         )  # eq:behavior_state
         m = self.memory(z, states, batch.history_mask, fused=pooled if c.instruction_entry == "memory_fusion" else None)
         mu = self.prior(z, m)  # eq:prior
