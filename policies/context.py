@@ -5,16 +5,19 @@ The hosts (pi0.5-style flow matching, RTC, Legato) condition on the instruction,
 history and proprioception only: no handoff features, no Haar coordinates. One small transformer
 encoder reads the token sequence
 
-    [register; instruction embeddings (L); pooled visual tokens per step (T); state per step (T)]
+    [register; instruction embeddings (L); the request step's visual tokens (N_v);
+     pooled visual tokens per step (T); state per step (T)]
 
-and its outputs are the context tokens the velocity network cross-attends to. A step's visual
-token is the masked mean of its N_v visual tokens; its state token embeds [proprio_t; u_{t-1}]
-(proprioception and the command executed before it). The register is a learned token that is
-never masked, so every softmax has at least one key even when an instruction or a history is all
-padding (no NaN).
+and its outputs are the context tokens the velocity network cross-attends to. The request step's
+N_v visual tokens enter one by one, as a VLA's image tokens do, so that self-attention can match
+the instruction to an object; the history's steps enter as the masked mean of their N_v visual
+tokens. A step's state token embeds [proprio_t; u_{t-1}] (proprioception and the command executed
+before it). The register is a learned token that is never masked, so every softmax has at least
+one key even when an instruction or a history is all padding (no NaN). Bundles trained before the
+request step's tokens entered have `object_tokens` False: S = 1 + L + 2T.
 
-Shapes: B batch, L instruction tokens, T history steps, N_v visual tokens per step, S = 1 + L + 2T
-context tokens, D model width.
+Shapes: B batch, L instruction tokens, T history steps, N_v visual tokens per step,
+S = 1 + L + N_v + 2T context tokens, D model width.
 """
 
 from __future__ import annotations
@@ -109,7 +112,9 @@ def _check_shape(name: str, tensor: torch.Tensor, expected: tuple[int | None, ..
 
 
 class ContextEncoder(nn.Module):
-    """Instruction, observation history and proprioception -> Context (B, 1 + L + 2T, D)."""
+    """Instruction, observation history and proprioception -> Context (B, S, D).
+
+    `object_tokens` False leaves out the request step's own visual tokens (S = 1 + L + 2T)."""
 
     def __init__(
         self,
@@ -123,6 +128,7 @@ class ContextEncoder(nn.Module):
         layers: int,
         history: int,
         max_instruction: int,
+        object_tokens: bool = True,
     ):
         super().__init__()
         self.vocab_size, self.d_v, self.d_p, self.n = vocab_size, d_v, d_p, n
@@ -134,6 +140,7 @@ class ContextEncoder(nn.Module):
         self.instruction_position = nn.Parameter(0.02 * torch.randn(max_instruction, d_model))
         self.step_position = nn.Parameter(0.02 * torch.randn(history, d_model))
         self.kind = nn.Parameter(0.02 * torch.randn(3, d_model))  # instruction, visual, state
+        self.object_kind = nn.Parameter(0.02 * torch.randn(d_model)) if object_tokens else None
         self.blocks = nn.ModuleList(Block(d_model, heads) for _ in range(layers))
         self.norm = nn.LayerNorm(d_model)
 
@@ -160,7 +167,7 @@ class ContextEncoder(nn.Module):
 
     def forward(self, batch: PolicyBatch) -> Context:
         """Encode a batch's instruction, visual history and proprioception (shapes as in
-        PolicyBatch). Returns Context with tokens (B, 1 + L + 2T, D) and their mask."""
+        PolicyBatch). Returns Context with tokens (B, S, D) and their mask."""
         self._validate(batch)
         B, L = batch.instruction.shape
         T = batch.visual.shape[1]
@@ -170,16 +177,14 @@ class ContextEncoder(nn.Module):
         steps = self.step_position[self.history - T :]  # the request step always gets the last one
         visual = self.visual_in(pooled) + steps + self.kind[1]
         state = self.state_in(torch.cat([batch.proprio, batch.executed], dim=-1)) + steps + self.kind[2]
-        tokens = torch.cat([self.register.expand(B, 1, -1), instruction, visual, state], dim=1)
-        mask = torch.cat(
-            [
-                torch.ones(B, 1, dtype=torch.bool, device=tokens.device),
-                batch.instruction_mask,
-                batch.history_mask & batch.visual_mask.any(-1),
-                batch.history_mask,
-            ],
-            dim=1,
-        )
+        parts = [self.register.expand(B, 1, -1), instruction]
+        masks = [torch.ones(B, 1, dtype=torch.bool, device=instruction.device), batch.instruction_mask]
+        if self.object_kind is not None:
+            parts.append(self.visual_in(batch.visual[:, -1]) + self.object_kind)
+            masks.append(batch.visual_mask[:, -1])
+        parts += [visual, state]
+        masks += [batch.history_mask & batch.visual_mask.any(-1), batch.history_mask]
+        tokens, mask = torch.cat(parts, dim=1), torch.cat(masks, dim=1)
         for block in self.blocks:
             tokens = block(tokens, mask)
         return Context(tokens=self.norm(tokens), mask=mask)

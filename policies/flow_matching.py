@@ -53,6 +53,8 @@ class FlowMatchingConfig:
         heads: attention heads (divides d_model).
         layers: velocity-network blocks (self-attention, cross-attention, MLP).
         context_layers: context-encoder blocks.
+        object_tokens: whether the request step's visual tokens enter the context one by one
+            (`policies.context`); False for the bundles trained before they did.
         euler_steps: Euler steps from tau = 1 to 0 when sampling.
         tau_schedule: how training draws tau: "uniform" U(0, 1), or "beta", pi0's schedule in
             this package's convention (see sample_tau).
@@ -70,6 +72,7 @@ class FlowMatchingConfig:
     heads: int = 4
     layers: int = 4
     context_layers: int = 2
+    object_tokens: bool = True
     euler_steps: int = 10
     tau_schedule: Literal["uniform", "beta"] = "uniform"
 
@@ -178,7 +181,7 @@ def make_context_encoder(config: FlowMatchingConfig) -> ContextEncoder:
     return ContextEncoder(
         vocab_size=config.vocab_size, d_v=config.d_v, d_p=config.d_p, n=config.n, d_model=config.d_model,
         heads=config.heads, layers=config.context_layers, history=config.history,
-        max_instruction=config.max_instruction,
+        max_instruction=config.max_instruction, object_tokens=config.object_tokens,
     )
 
 

@@ -29,19 +29,36 @@ def build(seed: int = 0, **overrides) -> FlowMatchingPolicy:
     return FlowMatchingPolicy(small_config(**overrides))
 
 
-def test_shapes():
-    policy = build()
+@pytest.mark.parametrize("object_tokens", [True, False])
+def test_shapes(object_tokens):
+    policy = build(object_tokens=object_tokens)
     c = policy.config
-    batch = random_batch(c, batch_size=3, L=5)
+    batch = random_batch(c, batch_size=3, L=5, N_v=4)
     condition = policy.condition(batch)
-    assert condition.tokens.shape == (3, 1 + 5 + 2 * c.history, c.d_model)
-    assert condition.mask.shape == (3, 1 + 5 + 2 * c.history)
+    S = 1 + 5 + 4 * object_tokens + 2 * c.history
+    assert condition.tokens.shape == (3, S, c.d_model)
+    assert condition.mask.shape == (3, S)
     chunk = policy.sample(condition, generator=torch.Generator().manual_seed(1))
     assert chunk.shape == (3, c.H, c.d_a)
     energy = policy.energy(condition, batch.target, torch.rand(3), torch.randn(3, c.H, c.d_a))
     assert energy.shape == (3,)
     loss = policy.loss(batch)
     assert loss.shape == () and torch.isfinite(loss)
+
+
+@pytest.mark.parametrize("object_tokens", [True, False])
+def test_only_object_tokens_tell_which_object_has_which_features(object_tokens):
+    """Swapping two objects' colors keeps the scene's mean token; only the request step's own
+    tokens show the change."""
+    policy = build(object_tokens=object_tokens)
+    batch = random_batch(policy.config, batch_size=2, N_v=3)
+    batch = replace(batch, visual_mask=torch.ones_like(batch.visual_mask), history_mask=torch.ones_like(batch.history_mask))
+    swapped = batch.visual.clone()
+    swapped[:, :, 0, 3:], swapped[:, :, 1, 3:] = batch.visual[:, :, 1, 3:], batch.visual[:, :, 0, 3:]
+    with torch.no_grad():
+        a = policy.condition(batch).tokens
+        b = policy.condition(replace(batch, visual=swapped)).tokens
+    assert torch.allclose(a, b, atol=1e-5) != object_tokens
 
 
 def test_shorter_history_and_full_padding_stay_finite():
