@@ -36,6 +36,8 @@ class PolicyBatch:
             (for RTC and Legato), or None.
         delay: (B,) int64 the delay k in control cycles, or None.
         target: (B, H, d_a) float32 the demonstrated chunk (training only), or None.
+        referents: (B, R) int64 the request step's visual-token rows the instruction names, -1
+            where a slot names nothing (training only, for a grounding loss), or None.
     """
 
     instruction: torch.Tensor
@@ -49,6 +51,7 @@ class PolicyBatch:
     prefix: torch.Tensor | None = None
     delay: torch.Tensor | None = None
     target: torch.Tensor | None = None
+    referents: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:

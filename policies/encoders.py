@@ -127,6 +127,15 @@ class MaskedAttention(nn.Module):
         self.kv = nn.Linear(d_kv, 2 * d_model)
         self.out = nn.Linear(d_model, d_model)
 
+    def logits(self, query: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+        """Attention logits (B, heads, Q, K) of the same queries and keys, -inf on masked keys."""
+        b, nq, d = query.shape
+        heads = lambda x: x.view(b, x.shape[1], self.n_heads, d // self.n_heads).transpose(1, 2)  # noqa: E731
+        q = heads(self.q(query))
+        k = heads(self.kv(keys).chunk(2, dim=-1)[0])
+        scores = q @ k.transpose(-2, -1) / math.sqrt(d // self.n_heads)
+        return scores.masked_fill(~key_mask[:, None, None, :], float("-inf"))
+
     def forward(self, query: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
         b, nq, d = query.shape
         heads = lambda x: x.view(b, x.shape[1], self.n_heads, d // self.n_heads).transpose(1, 2)  # noqa: E731

@@ -365,6 +365,32 @@ def test_only_the_selector_reads_out_the_named_objects_position(pool):
         assert error > 0.1  # xy is uniform on [-1, 1]^2: guessing gives 1/3 per axis
 
 
+def test_grounding_loss_trains_the_selector_toward_the_named_objects():
+    config = dataclasses.replace(TINY, lambda_ground=1.0)
+    model, batch = make_model(config), make_batch(config, gen())
+    referents = torch.tensor([[0, 2], [1, -1], [-1, -1], [2, 0]])
+    labelled = dataclasses.replace(batch, referents=referents)
+    losses = model.losses(labelled, generator=gen(3))
+    assert losses.ground > 0
+    torch.testing.assert_close(losses.total, losses.struct + losses.prior + losses.ground)
+    torch.testing.assert_close(model.losses(batch, generator=gen(3)).ground, torch.zeros(()))
+    (grad,) = torch.autograd.grad(losses.ground, model.history.visual.queries)
+    assert grad.abs().sum() > 0
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(30):
+        loss = model.losses(labelled, generator=gen(4)).ground
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        condition, language = model._condition(batch)
+        logits = model.history.visual.selection_logits(
+            condition.context, condition.context_mask, language, batch.instruction_mask
+        )
+    named = referents >= 0
+    assert logits.argmax(-1)[named].tolist() == referents[named].tolist()
+
+
 def test_image_path_runs_end_to_end():
     config = dataclasses.replace(TINY, visual_encoder="image", image_size=16, image_grid=2, d_v=3 * 16 * 16)
     model, batch = make_model(config), make_batch(config, gen(), objects=2)

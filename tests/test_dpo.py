@@ -87,7 +87,8 @@ def replay_pairs(requests: RequestBuffer, seed: int = 1) -> Pairs:
     fields = ("instruction", "instruction_mask", "visual", "visual_mask", "proprio", "executed", "history_mask",
               "handoff", "prefix", "delay")  # fmt: skip
     target = np.random.default_rng(seed).normal(scale=0.7, size=requests.prefix.shape).astype(np.float32)
-    return Pairs(**{k: getattr(requests, k) for k in fields}, target=target)
+    referents = np.full((len(target), 2), -1, dtype=np.int64)
+    return Pairs(**{k: getattr(requests, k) for k in fields}, target=target, referents=referents)
 
 
 class QuadraticPolicy(ChunkPolicy):
@@ -216,7 +217,7 @@ def test_a_short_dpo_run_raises_the_preferred_relative_likelihood(kind, panda_to
     requests = random_requests(panda_tokenizer[1].vocab_size)
     pairs = random_pairs(requests, P=8)
     assert np.all(evaluate_delta(policy, reference, pairs, requests) == 0)
-    config = DPOConfig(steps=25, batch_size=8, lr=2e-3, progress=False)
+    config = DPOConfig(steps=40, batch_size=8, lr=2e-3, progress=False)
     train_dpo(policy, pairs, requests, replay_pairs(requests), config)
     delta = evaluate_delta(policy, reference, pairs, requests, seed=5)
     assert np.all(delta > 0), delta

@@ -43,6 +43,9 @@ def test_pairs_hold_the_rolled_handoff_and_the_aligned_targets(dataset, panda):
     steps, valid = history_steps(1, layout)
     assert steps.tolist() == [0, 0, 1] and valid.tolist() == [False, False, True]
     assert not pairs.history_mask[1][:2].any() and not pairs.visual_mask[1][:2].any()
+    red_block = make_scene("panda").object_names.index("red_block")  # "pick up the red block"
+    assert pairs.referents.shape == (len(pairs), 2)
+    assert (pairs.referents[:, 0] == red_block).all() and (pairs.referents[:, 1] == -1).all()
     with pytest.raises(PairError):
         PairLayout(horizon=15)
     with pytest.raises(PairError, match="proprio"):

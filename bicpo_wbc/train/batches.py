@@ -14,6 +14,8 @@ float64) and the policy side (torch float32). Both build the same inputs, from t
               time), normalized; past the episode's end the last action is held
     prefix    "request" alignment: the outgoing actions aligned to the chunk's slots (the
               executed actions from r on), normalized; Legato and RTC condition on them
+    referents the object-token rows the instruction names (`bicpo_wbc.train.referents`), at the
+              request step; a training label, like target
 
 Actions are task-space (controllers.ik layout) or joint-space, by `PairLayout.action_space`.
 """
@@ -30,6 +32,7 @@ import torch
 
 from bicpo_wbc.data import Dataset
 from bicpo_wbc.rollout import HandoffRollout
+from bicpo_wbc.train.referents import named_objects
 from controllers.timing import ServoState
 from policies.base import PolicyBatch
 from policies.encoders import WordTokenizer
@@ -136,7 +139,8 @@ class Pairs:
 
     Attributes: instruction (P, L) int64, instruction_mask (P, L) bool, visual (P, T, N, d_v),
     visual_mask (P, T, N), proprio (P, T, d_p), executed (P, T, n), history_mask (P, T),
-    handoff (P, 6n), prefix (P, H, d_a), delay (P,), target (P, H, d_a); float32 where float.
+    handoff (P, 6n), prefix (P, H, d_a), delay (P,), target (P, H, d_a), referents (P, R) int64
+    (-1 where a slot names nothing); float32 where float.
     """
 
     instruction: np.ndarray
@@ -150,6 +154,7 @@ class Pairs:
     prefix: np.ndarray
     delay: np.ndarray
     target: np.ndarray
+    referents: np.ndarray
 
     def __len__(self) -> int:
         return self.target.shape[0]
@@ -198,7 +203,7 @@ class Pairs:
 #: The PolicyBatch inputs of one request (everything but the training target), in field order.
 INPUT_FIELDS = ("instruction", "instruction_mask", "visual", "visual_mask", "proprio", "executed", "history_mask",
                 "handoff", "prefix", "delay")  # fmt: skip
-_FIELDS = (*INPUT_FIELDS, "target")
+_FIELDS = (*INPUT_FIELDS, "target", "referents")
 
 
 def history_steps(request: int, layout: PairLayout) -> tuple[np.ndarray, np.ndarray]:
@@ -225,6 +230,7 @@ def build_pairs(
         actions = episode.task_action if layout.action_space == "task" else episode.action
         ids, mask = tokenizer.encode([episode.instruction], length=layout.max_instruction)
         objects = episode.objects.reshape(episode.length, n_objects, -1)
+        present = np.any(objects != 0, axis=-1)  # (length, N)
         for k in layout.delays:
             for r in range(0, episode.length - k, request_stride):
                 steps, valid = history_steps(r, layout)
@@ -238,7 +244,7 @@ def build_pairs(
                 rows["instruction"].append(ids[0].numpy())
                 rows["instruction_mask"].append(mask[0].numpy())
                 rows["visual"].append(objects[steps])
-                rows["visual_mask"].append(np.any(objects[steps] != 0, axis=-1) & valid[:, None])
+                rows["visual_mask"].append(present[steps] & valid[:, None])
                 rows["proprio"].append(layout.proprio_features(episode.state[steps], normalizer))
                 rows["executed"].append(normalizer.commands(episode.servo_command[steps]))
                 rows["history_mask"].append(valid)
@@ -246,9 +252,11 @@ def build_pairs(
                 rows["prefix"].append(normalizer.actions(actions[prefix_index]))
                 rows["delay"].append(k)
                 rows["target"].append(normalizer.actions(actions[index]))
+                rows["referents"].append(named_objects(episode.instruction, objects[r], present[r]))
     if not rows["target"]:
         raise PairError("the dataset yields no training pairs (episodes shorter than the delays?)")
-    dtypes = {"instruction": np.int64, "instruction_mask": bool, "visual_mask": bool, "history_mask": bool, "delay": np.int64}
+    dtypes = {"instruction": np.int64, "instruction_mask": bool, "visual_mask": bool, "history_mask": bool,
+              "delay": np.int64, "referents": np.int64}  # fmt: skip
     arrays = {name: np.stack(values).astype(dtypes.get(name, np.float32)) for name, values in rows.items()}
     if arrays["handoff"].shape[1] != 6 * n:
         raise PairError(f"handoff features have width {arrays['handoff'].shape[1]}, expected {6 * n}")

@@ -65,13 +65,29 @@ class VisualSelector(nn.Module):
         language_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         b, t, n, d = visual.shape
-        queries = self.queries.expand(b, -1, -1)
-        if language is not None:
-            queries = queries + self.read_instruction(self.query_norm(queries), language, language_mask)
-        queries = queries.repeat_interleave(t, dim=0)  # (B T, n_queries, d)
+        queries = self._queries(b, language, language_mask).repeat_interleave(t, dim=0)  # (B T, n_queries, d)
         tokens = self.token_norm(visual.reshape(b * t, n, d))
         selected = self.select(queries, tokens, visual_mask.reshape(b * t, n))  # zero on steps without tokens
         return self.out(selected.reshape(b, t, -1))
+
+    def selection_logits(
+        self,
+        visual: torch.Tensor,
+        visual_mask: torch.Tensor,
+        language: torch.Tensor | None = None,
+        language_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Head-mean attention logits (B, n_queries, N_v) of the queries over one step's tokens
+        visual (B, N_v, d) with mask (B, N_v); -inf on padding."""
+        queries = self._queries(visual.shape[0], language, language_mask)
+        return self.select.logits(queries, self.token_norm(visual), visual_mask).mean(1)
+
+    def _queries(self, b: int, language: torch.Tensor | None, language_mask: torch.Tensor | None) -> torch.Tensor:
+        """The queries (B, n_queries, d), each having read the instruction when it is given."""
+        queries = self.queries.expand(b, -1, -1)
+        if language is None:
+            return queries
+        return queries + self.read_instruction(self.query_norm(queries), language, language_mask)
 
 
 class HistoryEncoder(nn.Module):

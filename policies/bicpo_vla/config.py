@@ -43,6 +43,11 @@ class BicpoConfig:
 
     Training:
         lambda_prior: weight of the prior loss beside L_struct.
+        lambda_ground: weight of the grounding loss: the cross-entropy of the visual selector's
+            query j over the request step's tokens against the j-th object the instruction names
+            (`PolicyBatch.referents`). Not in the paper's objective: the instruction-to-object
+            binding is otherwise learned only through the chunk loss, too slowly for the CPU
+            budgets here (docs/RESULTS.md). 0 trains without it.
         tau_alpha: flow times are drawn tau ~ Beta(tau_alpha, 1), which for tau_alpha > 1 favors
             the noisy end (tau = 1) where inference evaluates the expert.
 
@@ -81,6 +86,7 @@ class BicpoConfig:
     image_size: int = 64
     image_grid: int = 4
     lambda_prior: float = 1.0
+    lambda_ground: float = 0.1
     tau_alpha: float = 1.5
     use_haar: bool = True
     use_handoff: bool = True
@@ -109,8 +115,11 @@ class BicpoConfig:
         for name in (*positive, "mamba_layers", "expert_layers"):
             if getattr(self, name) < 1:
                 raise BicpoConfigError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.tau_alpha <= 0 or self.lambda_prior < 0:
-            raise BicpoConfigError(f"tau_alpha={self.tau_alpha} must be > 0 and lambda_prior={self.lambda_prior} >= 0")
+        if self.tau_alpha <= 0 or self.lambda_prior < 0 or self.lambda_ground < 0:
+            raise BicpoConfigError(
+                f"tau_alpha={self.tau_alpha} must be > 0, lambda_prior={self.lambda_prior} and "
+                f"lambda_ground={self.lambda_ground} >= 0"
+            )
 
     @property
     def handoff_dim(self) -> int:

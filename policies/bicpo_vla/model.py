@@ -2,7 +2,7 @@
 
 condition(batch) computes chi = (Phi_r, z_r, m_r, mu_r, g_k) once per request; sample() makes a
 chunk in two expert evaluations; energy() is the ordered flow energy used by BICPO's DPO; loss()
-is L_struct + lambda_prior * prior MSE.
+is L_struct + lambda_prior * prior MSE + lambda_ground * the selector's grounding loss.
 
 Parameter groups (for the DPO stage):
 - semantic_parameters(): visual and language encoders, W_l, instruction router, history encoder,
@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from policies.base import ChunkPolicy, PolicyBatch
-from policies.bicpo_vla.behavior import BehaviorMemory, HistoryEncoder, InstructionRouter, PriorDecoder
+from policies.bicpo_vla.behavior import BehaviorMemory, HistoryEncoder, InstructionRouter, PriorDecoder, VisualSelector
 from policies.bicpo_vla.config import BicpoConfig
 from policies.bicpo_vla.generator import BicpoCondition, FlowTerms, OrderedGenerator
 from policies.bicpo_vla.handoff import HandoffProjector
@@ -39,15 +39,19 @@ class BicpoLosses:
     """The training losses of one batch.
 
     Attributes:
-        total: scalar L_struct + lambda_prior * prior.
+        total: scalar L_struct + lambda_prior * prior + lambda_ground * ground.
         struct: scalar L_struct (eq:struct_loss), as means over elements.
         prior: scalar MSE of mu_r to the target chunk.
+        ground: scalar cross-entropy of the visual selector's queries over the request step's
+            tokens against the objects the instruction names (0 without referents, or where the
+            selector reads no instruction).
         flow: the per-sample flow terms behind L_struct.
     """
 
     total: torch.Tensor
     struct: torch.Tensor
     prior: torch.Tensor
+    ground: torch.Tensor
     flow: FlowTerms
 
 
@@ -90,6 +94,11 @@ class BicpoVLA(ChunkPolicy):
 
     def condition(self, batch: PolicyBatch) -> BicpoCondition:
         """chi = (Phi_r, z_r, m_r, mu_r, g_k) for a batch (see BicpoCondition for shapes)."""
+        return self._condition(batch)[0]
+
+    def _condition(self, batch: PolicyBatch) -> tuple[BicpoCondition, torch.Tensor | None]:
+        """The condition and the instruction features L_b (B, L, d) the selector's queries read
+        (None where they read none)."""
         c = self.config
         self._check_batch(batch)
         visual, visual_mask = self._visual(batch)
@@ -100,6 +109,7 @@ class BicpoVLA(ChunkPolicy):
             pooled = masked_mean(language, batch.instruction_mask)
             if self.router is not None:
                 visual = self.router(visual, language, batch.instruction_mask)  # eq:visual_query
+        read = language if self.router is not None else None
         z, states = self.history(
             visual,
             visual_mask,
@@ -107,7 +117,7 @@ class BicpoVLA(ChunkPolicy):
             batch.proprio,
             batch.history_mask,
             fused=pooled if c.instruction_entry == "query_fusion" else None,
-            language=language if self.router is not None else None,
+            language=read,
             language_mask=batch.instruction_mask,
         )  # eq:behavior_state
         m = self.memory(z, states, batch.history_mask, fused=pooled if c.instruction_entry == "memory_fusion" else None)
@@ -117,7 +127,7 @@ class BicpoVLA(ChunkPolicy):
             g = z.new_zeros(z.shape)
         else:
             g = self.handoff(batch.handoff)  # eq:handoff
-        return BicpoCondition(
+        condition = BicpoCondition(
             context=visual[:, -1],
             context_mask=visual_mask[:, -1],
             behavior=z,
@@ -127,6 +137,7 @@ class BicpoVLA(ChunkPolicy):
             prior_residual=mu_d,
             handoff=g,
         )
+        return condition, read
 
     def _visual(self, batch: PolicyBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Visual tokens (B, T, N, d) and mask (B, T, N); padded inputs are zeroed first."""
@@ -204,13 +215,13 @@ class BicpoVLA(ChunkPolicy):
             raise PolicyInputError(f"{name} has shape {tuple(x.shape)}, expected {shape}")
 
     def losses(self, batch: PolicyBatch, *, generator: torch.Generator | None = None) -> BicpoLosses:
-        """L_struct and the prior loss on a batch with `target`; tau ~ Beta(tau_alpha, 1) and
-        noise per sample from `generator`. The residual stage is conditioned on sg(C^), the
-        scaffold stage's one-step clean estimate at the same tau (equal to inference's C^ at
-        tau = 1)."""
+        """L_struct, the prior loss and the grounding loss on a batch with `target` (and
+        `referents` for grounding); tau ~ Beta(tau_alpha, 1) and noise per sample from
+        `generator`. The residual stage is conditioned on sg(C^), the scaffold stage's one-step
+        clean estimate at the same tau (equal to inference's C^ at tau = 1)."""
         if batch.target is None:
             raise PolicyInputError("batch.target is None: the training loss needs the demonstrated chunk")
-        cond = self.condition(batch)
+        cond, language = self._condition(batch)
         shape = self._chunk_shape(cond)
         self._check_chunk("batch.target", batch.target, shape)
         device, dtype = batch.target.device, batch.target.dtype
@@ -222,7 +233,24 @@ class BicpoVLA(ChunkPolicy):
         flow = self.generator.flow_terms(scaffold, residual, eps_c, eps_d, tau, cond, residual_given="estimate")
         struct = 0.5 * (flow.scaffold_error.mean() + flow.residual_error.mean())  # eq:struct_loss
         prior = (cond.prior - batch.target).square().mean()
-        return BicpoLosses(total=struct + self.config.lambda_prior * prior, struct=struct, prior=prior, flow=flow)
+        ground = self._grounding_loss(cond, language, batch)
+        c = self.config
+        total = struct + c.lambda_prior * prior + c.lambda_ground * ground
+        return BicpoLosses(total=total, struct=struct, prior=prior, ground=ground, flow=flow)
+
+    def _grounding_loss(self, cond: BicpoCondition, language: torch.Tensor | None, batch: PolicyBatch) -> torch.Tensor:
+        """Mean cross-entropy (scalar) of selector query j's attention over the request step's
+        routed tokens against referent j, over the slots that name an object."""
+        selector = self.history.visual
+        if batch.referents is None or language is None or not isinstance(selector, VisualSelector):
+            return cond.prior.new_zeros(())
+        slots = min(batch.referents.shape[1], self.config.visual_queries)
+        referents = batch.referents[:, :slots]
+        named = referents >= 0
+        if not named.any():
+            return cond.prior.new_zeros(())
+        logits = selector.selection_logits(cond.context, cond.context_mask, language, batch.instruction_mask)
+        return nn.functional.cross_entropy(logits[:, :slots][named], referents[named])
 
     def loss(self, batch: PolicyBatch, *, generator: torch.Generator | None = None) -> torch.Tensor:
         """L_struct + lambda_prior * prior loss (scalar)."""
