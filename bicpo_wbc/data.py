@@ -5,7 +5,8 @@ On disk a dataset follows LeRobot's parquet layout (v2), so other tools read it:
     root/
       meta/info.json          fps, robot, features (name -> dtype, shape), counts
       meta/tasks.jsonl        {"task_index": i, "task": "<instruction>"}
-      meta/episodes.jsonl     {"episode_index": e, "tasks": [...], "length": T, "success": b, "seed": s}
+      meta/episodes.jsonl     {"episode_index": e, "tasks": [...], "length": T, "success": b, "seed": s,
+                               "labelled_from": c}
       meta/stats.json         per-feature mean, std, min, max (normalization statistics)
       data/chunk-000/episode_000000.parquet   one row per control cycle
 
@@ -19,7 +20,9 @@ Columns of an episode file (one row per control cycle t, n command channels):
     timestamp float32 (s), frame_index, episode_index, index, task_index int64
 
 Any (r, k) training pair can be rebuilt from these: the state at r, the outgoing commands
-action[r : r+k], and the target chunk action[r+k : r+k+H].
+action[r : r+k], and the target chunk action[r+k : r+k+H]. An episode's actions are the
+expert's from cycle `labelled_from` on (0 for a demonstration; later for a correction episode,
+where a policy drove first, `bicpo_wbc.corrections`): only chunks from there on are targets.
 """
 
 from __future__ import annotations
@@ -64,6 +67,8 @@ class Episode:
         state, objects, action, task_action, servo_q, servo_v, servo_a, servo_command: per cycle.
         success: whether the task predicate held at the end.
         seed: the seed that generated it.
+        labelled_from: the first cycle whose action is the expert's (earlier ones were a
+            policy's, kept as the history of the states it led to).
     """
 
     instruction: str
@@ -77,6 +82,7 @@ class Episode:
     servo_command: np.ndarray
     success: bool
     seed: int
+    labelled_from: int = 0
 
     @property
     def length(self) -> int:
@@ -95,7 +101,10 @@ class Episode:
         }
 
     def validate(self) -> None:
-        """Raise DatasetError unless every field is finite and has T rows."""
+        """Raise DatasetError unless every field is finite and has T rows, and labelled_from is a
+        cycle of the episode."""
+        if not 0 <= self.labelled_from < self.length:
+            raise DatasetError(f"labelled_from = {self.labelled_from}, expected a cycle in [0, {self.length})")
         for name, value in self.columns().items():
             if value.ndim != 2 or value.shape[0] != self.length:
                 raise DatasetError(f"episode column {name} has shape {value.shape}, expected ({self.length}, dim)")
@@ -143,6 +152,7 @@ def write_dataset(root: str | Path, episodes: list[Episode], *, robot: str, fps:
                 "length": t,
                 "success": bool(episode.success),
                 "seed": int(episode.seed),
+                "labelled_from": int(episode.labelled_from),
             }
             episodes_file.write(json.dumps(record) + "\n")
     with open(root / "meta" / "tasks.jsonl", "w") as tasks_file:
@@ -242,6 +252,7 @@ def load_dataset(root: str | Path, *, with_stats: bool = True) -> Dataset:
                 servo_command=columns["servo.command"],
                 success=bool(record["success"]),
                 seed=int(record["seed"]),
+                labelled_from=int(record.get("labelled_from", 0)),
             )
         )
     stats = _read_json(root / "meta" / "stats.json") if with_stats else None

@@ -1,5 +1,6 @@
 """Dataset storage: exact round trip, LeRobot-style layout, statistics, (r, k) pairs."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -45,6 +46,19 @@ def test_round_trip_is_exact_and_the_layout_is_lerobots(tmp_path):
     assert set(table.column("episode_index").to_pylist()) == {2}
     tasks = [json.loads(line) for line in (root / "meta" / "tasks.jsonl").read_text().splitlines()]
     assert tasks[table.column("task_index")[0].as_py()]["task"] == episodes[2].instruction
+
+
+def test_the_first_labelled_cycle_round_trips_and_old_records_read_as_zero(tmp_path):
+    episodes = [dataclasses.replace(make_synthetic_episode(0), labelled_from=5), make_synthetic_episode(1)]
+    root = write_dataset(tmp_path / "ds", episodes, robot="panda", fps=20.0)
+    assert [e.labelled_from for e in load_dataset(root).episodes] == [5, 0]
+    records = [json.loads(line) for line in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
+    for record in records:
+        del record["labelled_from"]  # a dataset written before corrections existed
+    (root / "meta" / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert [e.labelled_from for e in load_dataset(root).episodes] == [0, 0]
+    with pytest.raises(DatasetError, match="labelled_from = 12"):
+        write_dataset(tmp_path / "bad", [dataclasses.replace(episodes[1], labelled_from=12)], robot="panda", fps=20.0)
 
 
 def test_statistics_are_computed_over_every_frame(tmp_path):

@@ -1,5 +1,6 @@
 """Training pairs, bundles and the policy chunk source: one boundary, consistent both ways."""
 
+import dataclasses
 
 import numpy as np
 import pytest
@@ -130,6 +131,20 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
         for name in ("visual", "visual_mask", "proprio", "executed", "history_mask", "instruction"):
             np.testing.assert_allclose(getattr(requests, name)[j], getattr(pairs, name)[cycle], atol=1e-5, err_msg=name)
         np.testing.assert_allclose(requests.handoff[j], pairs.handoff[cycle], atol=1e-5)
+
+
+def test_pairs_target_only_the_expert_labelled_cycles(dataset, panda):
+    tokenizer = suite_tokenizer("panda")
+    normalizer = Normalizer.from_stats(dataset.stats, "task")
+    episode = dataset.episodes[0]
+    corrected = dataclasses.replace(dataset, episodes=(dataclasses.replace(episode, labelled_from=20),))
+    for alignment, first in (("handoff", 20 - 3), ("request", 20)):
+        layout = PairLayout(history=3, stride=4, delays=(3,), alignment=alignment)
+        pairs = build_pairs(corrected, panda, tokenizer, normalizer, layout, request_stride=1, n_objects=MAX_OBJECTS)
+        assert len(pairs) == episode.length - 3 - first  # requests r = first .. length - 4
+        start = first + 3 if alignment == "handoff" else first
+        np.testing.assert_allclose(pairs.target[0], normalizer.actions(episode.task_action[start : start + 16]),
+                                   rtol=1e-5, atol=1e-5)  # fmt: skip
 
 
 def test_history_dropout_cuts_the_history_to_the_request_step(dataset, panda):

@@ -222,7 +222,8 @@ def build_pairs(
     request_stride: int = 2,
     n_objects: int,
 ) -> Pairs:
-    """Every (r, k) pair: r on a `request_stride` grid, k in layout.delays, r + k in the episode."""
+    """Every (r, k) pair: r on a `request_stride` grid, k in layout.delays, r + k in the episode,
+    and the target's first action the expert's (its cycle >= the episode's labelled_from)."""
     rollout = HandoffRollout(robot)
     n, H = robot.spec.n, layout.horizon
     rows = {name: [] for name in _FIELDS}
@@ -233,12 +234,14 @@ def build_pairs(
         present = np.any(objects != 0, axis=-1)  # (length, N)
         for k in layout.delays:
             for r in range(0, episode.length - k, request_stride):
+                start = r + k if layout.alignment == "handoff" else r
+                if start < episode.labelled_from:
+                    continue
                 steps, valid = history_steps(r, layout)
                 state = ServoState(
                     q=episode.servo_q[r], v=episode.servo_v[r], a=episode.servo_a[r], command=episode.servo_command[r]
                 )
                 handoff = rollout.roll(state, episode.action[r : r + k])
-                start = r + k if layout.alignment == "handoff" else r
                 index = np.minimum(np.arange(start, start + H), episode.length - 1)
                 prefix_index = np.minimum(np.arange(r, r + H), episode.length - 1)
                 rows["instruction"].append(ids[0].numpy())
