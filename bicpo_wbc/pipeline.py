@@ -4,8 +4,11 @@
 
 1. demonstrations: scripted experts in the task suite, through the executor (delay k = 4),
    in worker processes (`bicpo_wbc.data.generate_episodes`); failed episodes are dropped;
-2. imitation and continuation warm-up of BICPO-VLA, imitation of the flow-matching host and of
-   Legato (`bicpo_wbc.train.imitation`); RTC is the host with inference-time guidance;
+2. correction episodes: a first BICPO-VLA imitation policy drives, the expert takes over and
+   finishes (`bicpo_wbc.corrections`); added to the demonstrations for BICPO-VLA;
+   imitation and continuation warm-up of BICPO-VLA on them, imitation of the flow-matching host
+   and of Legato on the demonstrations (`bicpo_wbc.train.imitation`); RTC is the host with
+   inference-time guidance;
 3. preference stages, one per reference policy (BICPO-VLA after its warm-up, flow matching, RTC,
    Legato): requests recorded by running the reference in the executor, same-condition
    candidates ranked by J_cont (`bicpo_wbc.train.candidates`), then reference-relative Flow-DPO
@@ -36,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 import robots
+from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
 from bicpo_wbc.train.bundle import load_bundle, save_bundle, save_derived
@@ -90,6 +94,11 @@ class PipelineConfig:
         dpo_episodes: episodes of 160 cycles whose requests each preference stage records.
         dpo_steps: optimizer steps of every DPO and SFT run.
         workers: processes that record demonstrations.
+        corrections: correction episodes (`bicpo_wbc.corrections`) recorded with a first
+            BICPO-VLA imitation policy (trained at the main budget on the demonstrations) and
+            added to the demonstrations BICPO-VLA is then trained on; 0 trains it on the
+            demonstrations alone. The hosts train on the demonstrations.
+        max_takeover: the last request the first policy may drive before the expert takes over.
         legato: build Legato and its preference stage.
         ablations: build table 4's variants, at `ablation` (the budget the variants and their
             own full model share, smaller than the main one).
@@ -106,6 +115,8 @@ class PipelineConfig:
     dpo_episodes: int = 12
     dpo_steps: int = 150
     workers: int = 2
+    corrections: int = 720
+    max_takeover: int = 15
     legato: bool = True
     ablations: bool = True
     ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4, proprio="position_velocity")
@@ -145,7 +156,8 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
     kwargs = dict(seed=seed, batch_size=config.batch_size, size=config.size)
     if not _done(bundles / "bicpo-warmup"):
         budget = config.bicpo
-        written = train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
+        bicpo_data = corrected_demonstrations(robot, data, out, seed=seed, config=config) if config.corrections else data
+        written = train("bicpo", robot, bicpo_data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
                         lr=budget.lr, proprio=budget.proprio, history_dropout=budget.history_dropout,
                         **kwargs)  # fmt: skip
         shutil.copytree(written["imitation"], bundles / "bicpo-imitation", dirs_exist_ok=True)
@@ -169,6 +181,27 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
         ablations(robot, data, out, bundles, seed=seed, config=config)
         print(f"ablations done ({time.perf_counter() - start:.0f} s)")
     return bundles
+
+
+def corrected_demonstrations(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> Path:
+    """The demonstrations plus `config.corrections` correction episodes, in `out/corrected`.
+
+    The correction episodes are driven by a first BICPO-VLA imitation policy (`out/bicpo-first`,
+    the main budget's imitation stage on the demonstrations alone), the expert taking over after
+    1..max_takeover requests."""
+    corrected = out / "corrected"
+    if (corrected / "meta" / "info.json").is_file():
+        return corrected
+    budget = config.bicpo
+    first = out / "bicpo-first"
+    if not _done(first / "imitation"):
+        train("bicpo", robot, data, first, steps=budget.steps, warmup_steps=0, lr=budget.lr, proprio=budget.proprio,
+              history_dropout=budget.history_dropout, seed=seed, batch_size=config.batch_size, size=config.size)  # fmt: skip
+    episodes = record_corrections(first / "imitation", config.corrections, seed=seed, max_takeover=config.max_takeover,
+                                  workers=config.workers, suite=robot)  # fmt: skip
+    demos = load_dataset(data, with_stats=False)
+    print(f"corrections: {len(episodes)} of {config.corrections} episodes finished by the expert")
+    return write_dataset(corrected, list(demos.episodes) + episodes, robot=robot, fps=demos.info["fps"])
 
 
 def preference_stage(
@@ -254,6 +287,8 @@ def main() -> None:
     parser.add_argument("--host-steps", type=int, default=defaults.host_steps)
     parser.add_argument("--host-lr", type=float, default=defaults.host_lr)
     parser.add_argument("--dpo-steps", type=int, default=defaults.dpo_steps)
+    parser.add_argument("--corrections", type=int, default=defaults.corrections,
+                        help="correction episodes for BICPO-VLA (0: demonstrations only)")
     parser.add_argument("--no-legato", action="store_true", help="skip the Legato host")
     parser.add_argument("--no-ablations", action="store_true", help="skip table 4's variants")
     args = parser.parse_args()
@@ -262,6 +297,7 @@ def main() -> None:
         bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,
                                   proprio=args.proprio, history_dropout=args.history_dropout),
         host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, legato=not args.no_legato,
+        corrections=args.corrections,
         ablations=not args.no_ablations,
     )  # fmt: skip
     print(build_all(args.robot, args.out, seed=args.seed, config=config))

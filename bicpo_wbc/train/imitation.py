@@ -124,11 +124,11 @@ def train(
 ) -> dict[str, Path]:
     """Train `kind` on the demonstrations in `data`; returns the written bundle folders.
 
-    For BICPO-VLA, `warmup_steps` (default `steps`) sets the warm-up stage's budget, `variant`
-    overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio features
-    (`PairLayout.proprio`), `history_dropout` the share of training pairs seen with their
-    history cut to the request's step (`Pairs.sampler`), and an imitation bundle already in `out/imitation` is continued
-    from instead of trained again."""
+    For BICPO-VLA, `warmup_steps` (default `steps`; 0 skips the stage) sets the warm-up stage's
+    budget, `variant` overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio
+    features (`PairLayout.proprio`), `history_dropout` the share of training pairs seen with
+    their history cut to the request's step (`Pairs.sampler`), and an imitation bundle already
+    in `out/imitation` is continued from instead of trained again."""
     torch.manual_seed(seed)
     robot = robots.load_robot(robot_name)
     dataset = load_dataset(data)
@@ -141,7 +141,8 @@ def train(
     pairs = build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS)
     train_pairs, val_pairs = pairs.split(0.1, seed)
     policy = make_policy(kind, robot, layout, tokenizer, size, variant)
-    stages = [("imitation", _without_handoff, False, steps), ("warmup", lambda p: p, True, warmup_steps or steps)]
+    warmup = steps if warmup_steps is None else warmup_steps
+    stages = [("imitation", _without_handoff, False, steps)] + ([("warmup", lambda p: p, True, warmup)] if warmup else [])
     if kind != "bicpo":
         stages = [("imitation", lambda p: p, True, steps)]
     written = {}
