@@ -2,6 +2,7 @@
 are kept, and continuity-DPO and chosen-only SFT bundles are written from the same pairs, each
 changing only the parameters DPO may change."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,7 +10,8 @@ import pytest
 import torch
 
 import robots
-from bicpo_wbc.data import write_dataset
+from bicpo_wbc import pipeline
+from bicpo_wbc.data import load_dataset, write_dataset
 from bicpo_wbc.pipeline import ABLATIONS, PipelineConfig, preference_stage
 from bicpo_wbc.sim import make_scene
 from bicpo_wbc.train.batches import Normalizer, PairLayout
@@ -94,3 +96,28 @@ def test_every_ablation_variant_builds_a_distinct_policy():
         make_policy("bicpo", robot, PairLayout(), tokenizer, TINY, {"use_haa": False})
     with pytest.raises(ValueError, match="only BICPO-VLA"):
         make_policy("legato", robot, PairLayout(), tokenizer, TINY, {"use_haar": False})
+
+
+def test_the_corrected_demonstrations_add_the_labelled_corrections_once(demos, tmp_path, monkeypatch):
+    calls = []
+
+    def fake_train(kind, robot, data, out, **kwargs):
+        calls.append(("train", kind, data, kwargs["warmup_steps"]))
+        (out / "imitation").mkdir(parents=True)
+        (out / "imitation" / "bundle.json").write_text("{}")
+
+    correction = dataclasses.replace(moving_episode(make_scene("panda"), 7), labelled_from=10)
+
+    def fake_record(bundle, count, **kwargs):
+        calls.append(("record", bundle, count, kwargs["max_takeover"]))
+        return [correction]
+
+    monkeypatch.setattr(pipeline, "train", fake_train)
+    monkeypatch.setattr(pipeline, "record_corrections", fake_record)
+    config = PipelineConfig(corrections=5, max_takeover=4)
+    corrected = pipeline.corrected_demonstrations("panda", demos, tmp_path, seed=0, config=config)
+    assert calls == [("train", "bicpo", demos, 0), ("record", tmp_path / "bicpo-first" / "imitation", 5, 4)]
+    episodes = load_dataset(corrected).episodes
+    assert len(episodes) == 3 and [e.labelled_from for e in episodes] == [0, 0, 10]
+    assert pipeline.corrected_demonstrations("panda", demos, tmp_path, seed=0, config=config) == corrected
+    assert len(calls) == 2  # the second call finds the dataset and builds nothing
