@@ -5,10 +5,9 @@
 1. demonstrations: scripted experts in the task suite, through the executor (delay k = 4),
    in worker processes (`bicpo_wbc.data.generate_episodes`); failed episodes are dropped;
 2. correction episodes: a first BICPO-VLA imitation policy drives, the expert takes over and
-   finishes (`bicpo_wbc.corrections`); added to the demonstrations for BICPO-VLA;
-   imitation and continuation warm-up of BICPO-VLA on them, imitation of the flow-matching host
-   and of Legato on the demonstrations (`bicpo_wbc.train.imitation`); RTC is the host with
-   inference-time guidance;
+   finishes (`bicpo_wbc.corrections`), added to the demonstrations; on them, imitation and
+   continuation warm-up of BICPO-VLA and imitation of the flow-matching host and of Legato
+   (`bicpo_wbc.train.imitation`); RTC is the host with inference-time guidance;
 3. preference stages, one per reference policy (BICPO-VLA after its warm-up, flow matching, RTC,
    Legato): requests recorded by running the reference in the executor, same-condition
    candidates ranked by J_cont (`bicpo_wbc.train.candidates`), then reference-relative Flow-DPO
@@ -96,8 +95,8 @@ class PipelineConfig:
         workers: processes that record demonstrations.
         corrections: correction episodes (`bicpo_wbc.corrections`) recorded with a first
             BICPO-VLA imitation policy (trained at the main budget on the demonstrations) and
-            added to the demonstrations BICPO-VLA is then trained on; 0 trains it on the
-            demonstrations alone. The hosts train on the demonstrations.
+            added to the demonstrations every policy is then trained on; 0 trains them on the
+            demonstrations alone.
         max_takeover: the last request the first policy may drive before the expert takes over.
         legato: build Legato and its preference stage.
         ablations: build table 4's variants, at `ablation` (the budget the variants and their
@@ -154,17 +153,17 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
         demonstrations(robot, data, config.demonstrations, seed, config.workers, config.instructions_per_scene)
     print(f"demonstrations: {len(load_dataset(data, with_stats=False).episodes)} episodes ({time.perf_counter() - start:.0f} s)")
     kwargs = dict(seed=seed, batch_size=config.batch_size, size=config.size)
+    train_data = corrected_demonstrations(robot, data, out, seed=seed, config=config) if config.corrections else data
     if not _done(bundles / "bicpo-warmup"):
         budget = config.bicpo
-        bicpo_data = corrected_demonstrations(robot, data, out, seed=seed, config=config) if config.corrections else data
-        written = train("bicpo", robot, bicpo_data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
+        written = train("bicpo", robot, train_data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
                         lr=budget.lr, proprio=budget.proprio, history_dropout=budget.history_dropout,
                         **kwargs)  # fmt: skip
         shutil.copytree(written["imitation"], bundles / "bicpo-imitation", dirs_exist_ok=True)
         shutil.copytree(written["warmup"], bundles / "bicpo-warmup", dirs_exist_ok=True)
     for kind in ("flow-matching", "legato") if config.legato else ("flow-matching",):
         if not _done(bundles / kind):
-            host = train(kind, robot, data, out / kind, steps=config.host_steps, lr=config.host_lr,
+            host = train(kind, robot, train_data, out / kind, steps=config.host_steps, lr=config.host_lr,
                          proprio=config.bicpo.proprio, history_dropout=config.bicpo.history_dropout,
                          **kwargs)["imitation"]  # fmt: skip
             shutil.copytree(host, bundles / kind, dirs_exist_ok=True)
