@@ -70,9 +70,9 @@ def _bundle(path: str, robot: str) -> Bundle:
 
 
 def correction_episode(bundle_path: str | Path, seed: int, takeover: int, suite: str = "panda") -> Episode | None:
-    """One correction episode in the scene of `seed` (its own instruction, as a demonstration of
-    that seed has), the policy of the bundle at `bundle_path` driving the first `takeover`
-    requests, delays k drawn from {3, 4, 5}.
+    """One correction episode: the scene reset with `seed` and the instruction it draws (as a
+    demonstration of that seed), the policy of the bundle at `bundle_path` driving the first
+    `takeover` requests, delays k drawn from the bundle layout's delays.
 
     Returns the recorded Episode (success: the expert finished the task), or None when the
     episode ended before the expert took over.
