@@ -127,20 +127,22 @@ class MaskedAttention(nn.Module):
         self.kv = nn.Linear(d_kv, 2 * d_model)
         self.out = nn.Linear(d_model, d_model)
 
+    def _heads(self, query: torch.Tensor, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Projected queries, keys and values, split into heads: (B, heads, Q or K, d / heads)."""
+        b, d = query.shape[0], query.shape[2]
+        split = lambda x: x.view(b, x.shape[1], self.n_heads, d // self.n_heads).transpose(1, 2)  # noqa: E731
+        k, v = self.kv(keys).chunk(2, dim=-1)
+        return split(self.q(query)), split(k), split(v)
+
     def logits(self, query: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
         """Attention logits (B, heads, Q, K) of the same queries and keys, -inf on masked keys."""
-        b, nq, d = query.shape
-        heads = lambda x: x.view(b, x.shape[1], self.n_heads, d // self.n_heads).transpose(1, 2)  # noqa: E731
-        q = heads(self.q(query))
-        k = heads(self.kv(keys).chunk(2, dim=-1)[0])
-        scores = q @ k.transpose(-2, -1) / math.sqrt(d // self.n_heads)
+        q, k, _ = self._heads(query, keys)
+        scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])
         return scores.masked_fill(~key_mask[:, None, None, :], float("-inf"))
 
     def forward(self, query: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
         b, nq, d = query.shape
-        heads = lambda x: x.view(b, x.shape[1], self.n_heads, d // self.n_heads).transpose(1, 2)  # noqa: E731
-        q = heads(self.q(query))
-        k, v = (heads(t) for t in self.kv(keys).chunk(2, dim=-1))
+        q, k, v = self._heads(query, keys)
         if key_mask is None:
             y = F.scaled_dot_product_attention(q, k, v)
         else:
