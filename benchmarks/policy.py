@@ -35,7 +35,7 @@ def _batch(robot, layout, tokenizer, batch_size: int, d_a: int, generator: torch
         instruction_mask=mask,
         visual=rand(batch_size, T, 8, 24),
         visual_mask=torch.ones(batch_size, T, 8, dtype=torch.bool),
-        proprio=rand(batch_size, T, layout.proprio_dim(n)),
+        proprio=rand(batch_size, T, layout.proprio_dim(robot.spec)),
         executed=rand(batch_size, T, n),
         history_mask=torch.ones(batch_size, T, dtype=torch.bool),
         handoff=rand(batch_size, 6 * n),

@@ -41,6 +41,7 @@ import robots
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
+from bicpo_wbc.train.batches import PROPRIO_KINDS
 from bicpo_wbc.train.bundle import load_bundle, save_bundle, save_derived
 from bicpo_wbc.train.candidates import CandidateConfig
 from bicpo_wbc.train.imitation import ModelSize, train
@@ -281,7 +282,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=defaults.bicpo.steps, help="BICPO-VLA imitation steps")
     parser.add_argument("--warmup-steps", type=int, default=defaults.bicpo.warmup_steps)
     parser.add_argument("--lr", type=float, default=defaults.bicpo.lr, help="BICPO-VLA peak learning rate")
-    parser.add_argument("--proprio", choices=["position", "position_velocity"], default=defaults.bicpo.proprio)
+    parser.add_argument("--proprio", choices=PROPRIO_KINDS, default=defaults.bicpo.proprio)
     parser.add_argument("--history-dropout", type=float, default=defaults.bicpo.history_dropout)
     parser.add_argument("--host-steps", type=int, default=defaults.host_steps)
     parser.add_argument("--host-lr", type=float, default=defaults.host_lr)

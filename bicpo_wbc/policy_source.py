@@ -86,8 +86,9 @@ class PolicySource:
     def batch(self, request: ChunkRequest) -> PolicyBatch:
         """Observe the scene, extend the history, and build the one-request PolicyBatch."""
         obs = observe(self.scene)
-        state = np.concatenate([obs.q, obs.v])
-        self._history.append((obs.objects, obs.object_mask, state, request.state.command))
+        proprio = self.layout.proprio_features(np.concatenate([obs.q, obs.v])[None], self.normalizer, self.robot)[0]
+        objects = self.normalizer.objects(obs.objects, obs.object_mask)
+        self._history.append((objects, obs.object_mask, proprio, request.state.command))
         pad = self.layout.history - len(self._history)
         steps = [self._history[0]] * pad + list(self._history)
         valid = np.array([False] * pad + [True] * len(self._history))
@@ -100,7 +101,7 @@ class PolicySource:
             instruction_mask=self._instruction_mask,
             visual=as_tensor([s[0] for s in steps]),
             visual_mask=as_tensor([s[1] for s in steps], torch.bool) & as_tensor(valid, torch.bool)[..., None],
-            proprio=as_tensor([self.layout.proprio_features(s[2], self.normalizer) for s in steps]),
+            proprio=as_tensor([s[2] for s in steps]),
             executed=as_tensor([self.normalizer.commands(s[3]) for s in steps]),
             history_mask=as_tensor(valid, torch.bool),
             handoff=as_tensor(request.handoff.features * self._handoff_scale),

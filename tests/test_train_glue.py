@@ -1,6 +1,7 @@
 """Training pairs, bundles and the policy chunk source: one boundary, consistent both ways."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -9,8 +10,16 @@ import torch
 from bicpo_wbc.data import load_dataset, write_dataset
 from bicpo_wbc.rollout import HandoffRollout
 from bicpo_wbc.sim import make_scene
-from bicpo_wbc.sim.observations import MAX_OBJECTS
-from bicpo_wbc.train.batches import Normalizer, PairError, PairLayout, build_pairs, history_steps
+from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
+from bicpo_wbc.train.batches import (
+    ROTATION_STD_FLOOR,
+    STD_FLOOR,
+    Normalizer,
+    PairError,
+    PairLayout,
+    build_pairs,
+    history_steps,
+)
 from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 from controllers.ik import task_space_chunk
@@ -51,6 +60,67 @@ def test_pairs_hold_the_rolled_handoff_and_the_aligned_targets(dataset, panda):
         PairLayout(horizon=15)
     with pytest.raises(PairError, match="proprio"):
         PairLayout(proprio="velocity")
+    with pytest.raises(PairError, match="action_space 'task'"):
+        PairLayout(proprio="position_pose", action_space="joint")
+
+
+def test_pose_proprio_is_the_position_and_its_normalized_forward_kinematics(dataset, panda):
+    normalizer = Normalizer.from_stats(dataset.stats, "task")
+    state = dataset.episodes[0].state[[0, 30]].astype(np.float64)
+    n = panda.spec.n
+    features = PairLayout(proprio="position_pose").proprio_features(state, normalizer, panda)
+    assert features.shape == (2, PairLayout(proprio="position_pose").proprio_dim(panda.spec)) == (2, n + 10)
+    np.testing.assert_allclose(features[:, :n], normalizer.proprio(state)[:, :n])
+    pose = features[:, n:] * normalizer.action_std + normalizer.action_mean
+    hand = panda.fk(state[1, :n])[0]
+    np.testing.assert_allclose(pose[1, :3], hand[:3, 3], atol=1e-9)
+    assert np.linalg.norm(pose[1, :3] - pose[0, :3]) > 0.01  # the episode moves the hand
+    assert np.allclose(PairLayout(proprio="position").proprio_features(state, normalizer, panda), features[:, :n])
+
+
+def test_object_tokens_normalize_over_the_real_rows_and_padding_stays_zero(dataset, panda):
+    normalizer = Normalizer.from_dataset(dataset, "task", MAX_OBJECTS)
+    tokens = np.concatenate([e.objects.reshape(-1, TOKEN_DIM) for e in dataset.episodes]).astype(np.float64)
+    real = tokens[np.any(tokens != 0, axis=1)]
+    assert len(real) < len(tokens)  # the suite pads its scenes' objects to MAX_OBJECTS rows
+    np.testing.assert_allclose(normalizer.object_mean, real.mean(0))
+    np.testing.assert_allclose(normalizer.object_std, np.maximum(real.std(0), STD_FLOOR))
+    episode = dataset.episodes[0]
+    objects = episode.objects.reshape(episode.length, MAX_OBJECTS, TOKEN_DIM).astype(np.float64)
+    present = np.any(objects != 0, axis=-1)
+    normalized = normalizer.objects(objects, present)
+    assert np.all(normalized[~present] == 0)
+    np.testing.assert_allclose(normalized[present], (objects[present] - real.mean(0)) / normalizer.object_std)
+    pairs = build_pairs(dataset, panda, suite_tokenizer("panda"), normalizer, PairLayout(history=1, delays=(3,)),
+                        request_stride=1, n_objects=MAX_OBJECTS)  # fmt: skip
+    np.testing.assert_allclose(pairs.visual[5, 0], normalized[5], atol=1e-5)
+    red_block = make_scene("panda").object_names.index("red_block")  # referents read the raw tokens
+    assert (pairs.referents[:, 0] == red_block).all()
+    with pytest.raises(PairError, match="no object rows"):
+        Normalizer.from_dataset(dataclasses.replace(dataset, episodes=()), "task", MAX_OBJECTS)
+
+
+def test_normalizer_json_round_trip_and_older_bundles_keep_raw_object_tokens(dataset):
+    normalizer = Normalizer.from_dataset(dataset, "task", MAX_OBJECTS)
+    again = Normalizer.from_json(normalizer.to_json())
+    for field in dataclasses.fields(Normalizer):
+        np.testing.assert_array_equal(getattr(again, field.name), getattr(normalizer, field.name))
+    older = json.loads(normalizer.to_json())
+    del older["object_mean"], older["object_std"]
+    raw = Normalizer.from_json(json.dumps(older))
+    tokens = np.arange(2 * TOKEN_DIM, dtype=float).reshape(2, TOKEN_DIM)
+    assert raw.object_mean is None and raw.objects(tokens, np.array([True, False])) is tokens
+    assert Normalizer.from_json(Normalizer.from_stats(dataset.stats, "task").to_json()).object_std is None
+
+
+def test_task_space_rotation_entries_have_their_own_std_floor(dataset):
+    stats = json.loads(json.dumps(dataset.stats))
+    stats["action.task"]["std"] = [0.0] * 10
+    stats["action"]["std"] = [0.0] * 8
+    task = Normalizer.from_stats(stats, "task")
+    assert task.action_std.tolist() == [STD_FLOOR] * 3 + [ROTATION_STD_FLOOR] * 6 + [STD_FLOOR]
+    assert Normalizer.from_stats(stats, "joint").action_std.tolist() == [STD_FLOOR] * 8
+    assert task.command_std.tolist() == [STD_FLOOR] * 8
 
 
 def test_bundles_round_trip_and_reject_what_they_are_not(dataset, panda, tmp_path):
@@ -92,7 +162,7 @@ def test_host_bundles_round_trip(dataset, panda, tmp_path, kind):
         assert torch.equal(a, b)
 
 
-@pytest.mark.parametrize("proprio", ["position_velocity", "position"])
+@pytest.mark.parametrize("proprio", ["position_velocity", "position", "position_pose"])
 def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, proprio):
     """A policy run in the executor, recorded as a demonstration: the batch the source built at
     each request equals the training pair of that request cycle (history, masks, handoff)."""
@@ -108,7 +178,8 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
     layout = PairLayout(delays=(4,), proprio=proprio)
     n, home = panda.spec.n, task_space_chunk(panda, panda.spec.home[None])[0]
     std = np.r_[[0.005] * 3, [0.01] * 6, [0.001]]
-    normalizer = Normalizer(home, std, np.full(2 * n, 0.1), np.full(2 * n, 0.5), panda.spec.home, np.full(n, 0.3))
+    normalizer = Normalizer(home, std, np.full(2 * n, 0.1), np.full(2 * n, 0.5), panda.spec.home, np.full(n, 0.3),
+                            object_mean=np.full(TOKEN_DIM, 0.2), object_std=np.full(TOKEN_DIM, 0.05))  # fmt: skip
     torch.manual_seed(0)
     bundle = Bundle("panda", "bicpo", make_policy("bicpo", panda, layout, tokenizer, ModelSize(32, 2, 1)), tokenizer,
                     normalizer, layout, handoff_active=True)  # fmt: skip
@@ -126,10 +197,13 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
     dataset = load_dataset(write_dataset(tmp_path / "panda", list(result.episodes), robot="panda", fps=20.0))
     pairs = build_pairs(dataset, panda, tokenizer, normalizer, layout, request_stride=1, n_objects=MAX_OBJECTS)
     requests = sources[0].buffer()
-    assert len(requests) >= 4 and requests.proprio.shape[-1] == layout.proprio_dim(n)
+    assert len(requests) >= 4 and requests.proprio.shape[-1] == layout.proprio_dim(panda.spec)
     for j, cycle in enumerate(requests.cycle):
         for name in ("visual", "visual_mask", "proprio", "executed", "history_mask", "instruction"):
-            np.testing.assert_allclose(getattr(requests, name)[j], getattr(pairs, name)[cycle], atol=1e-5, err_msg=name)
+            # the dataset stores measured states in float32: their forward kinematics (the
+            # "position_pose" features, over a 5 mm std) differ from the run's by ~1e-5
+            atol = 1e-4 if name == "proprio" else 1e-5
+            np.testing.assert_allclose(getattr(requests, name)[j], getattr(pairs, name)[cycle], atol=atol, err_msg=name)
         np.testing.assert_allclose(requests.handoff[j], pairs.handoff[cycle], atol=1e-5)
 
 

@@ -6,8 +6,8 @@ float64) and the policy side (torch float32). Both build the same inputs, from t
 
     history   T steps at stride s cycles, ending at the request cycle r (left-padded, masked):
               object tokens (N_obj, d_v), proprio ([q; v], or q alone: PairLayout.proprio) and
-              the command executed before the step (servo.command = u_{t-1}), proprio and
-              commands normalized
+              the command executed before the step (servo.command = u_{t-1}); proprio,
+              commands and the real object rows normalized (padding rows stay zero)
     handoff   [h_{r+k}; dh] of the frozen rollout of servo state r through action[r : r+k]
     target    H actions from r + k ("handoff" alignment: BICPO-VLA) or from r ("request"
               alignment: the flow-matching hosts, whose first k entries are skipped at run
@@ -33,13 +33,24 @@ import torch
 from bicpo_wbc.data import Dataset
 from bicpo_wbc.rollout import HandoffRollout
 from bicpo_wbc.train.referents import named_objects
+from controllers.ik import ARM_DIM, task_space_chunk, task_space_layout
 from controllers.timing import ServoState
 from policies.base import PolicyBatch
 from policies.encoders import WordTokenizer
 from robots.model import Robot
+from robots.spec import RobotSpec
+
+#: The proprio features a PairLayout knows (see `PairLayout.proprio`).
+PROPRIO_KINDS = ("position_velocity", "position", "position_pose")
 
 #: Smallest standard deviation used to normalize a feature (constant features stay finite).
 STD_FLOOR = 1e-2
+
+#: Smallest standard deviation of a task-space action's 6D rotation entries (unitless). The
+#: demonstrations hold the end effector's orientation almost constant, and the expert's few
+#: degrees of rotation while recovering (correction episodes) would otherwise weigh in the loss
+#: like centimetres of position. 0.05 is about 3 degrees.
+ROTATION_STD_FLOOR = 5e-2
 
 
 class PairError(ValueError):
@@ -58,9 +69,14 @@ class PairLayout:
         action_space: "task" (end-effector poses + gripper) or "joint" (channel positions).
         alignment: "handoff" (chunk starts at r + k) or "request" (chunk starts at r).
         max_instruction: L, instruction tokens.
-        proprio: "position_velocity" ([q; v], d_p = 2n) or "position" (q, d_p = n). Without
-            the measured velocity a policy cannot copy the motion it is in from its input, and
-            its own small deviations in closed loop do not read as a different behavior.
+        proprio: "position_velocity" ([q; v], d_p = 2n), "position" (q, d_p = n) or
+            "position_pose" ([q; x(q)], d_p = n + d_a: q and the task-space pose its forward
+            kinematics reach, in the action layout and normalized like task-space actions;
+            action_space "task" only). Without the measured velocity a policy cannot copy the
+            motion it is in from its input, and its own small deviations in closed loop do not
+            read as a different behavior; the pose puts the end effector in the object tokens'
+            world frame, so that where to go next is a difference of inputs, not a learned
+            forward kinematics.
     """
 
     horizon: int = 16
@@ -70,7 +86,7 @@ class PairLayout:
     action_space: Literal["task", "joint"] = "task"
     alignment: Literal["handoff", "request"] = "handoff"
     max_instruction: int = 16
-    proprio: Literal["position_velocity", "position"] = "position_velocity"
+    proprio: Literal["position_velocity", "position", "position_pose"] = "position_velocity"
 
     def __post_init__(self):
         if self.horizon < 2 or self.horizon % 2:
@@ -79,22 +95,35 @@ class PairLayout:
             raise PairError(f"history {self.history}, stride {self.stride}, delays {self.delays}: must be >= 1")
         if self.action_space not in ("task", "joint") or self.alignment not in ("handoff", "request"):
             raise PairError(f"action_space {self.action_space!r} / alignment {self.alignment!r} unknown")
-        if self.proprio not in ("position_velocity", "position"):
-            raise PairError(f"proprio {self.proprio!r} unknown; known: 'position_velocity', 'position'")
+        if self.proprio not in PROPRIO_KINDS:
+            raise PairError(f"proprio {self.proprio!r} unknown; known: {', '.join(PROPRIO_KINDS)}")
+        if self.proprio == "position_pose" and self.action_space != "task":
+            raise PairError("proprio 'position_pose' is normalized like task-space actions: needs action_space 'task'")
 
-    def proprio_dim(self, n: int) -> int:
-        """d_p, the proprio features per history step of a robot with n channels."""
-        return 2 * n if self.proprio == "position_velocity" else n
+    def proprio_dim(self, spec: RobotSpec) -> int:
+        """d_p, the proprio features per history step of a robot."""
+        n = spec.n
+        return {"position_velocity": 2 * n, "position": n, "position_pose": n + task_space_layout(spec).dim}[self.proprio]
 
-    def proprio_features(self, state: np.ndarray, normalizer: "Normalizer") -> np.ndarray:
-        """Normalized proprio features (..., d_p) of measured states [q; v] (..., 2n)."""
+    def proprio_features(self, state: np.ndarray, normalizer: "Normalizer", robot: Robot) -> np.ndarray:
+        """Normalized proprio features (m, d_p) of measured states [q; v] (m, 2n)."""
         features = normalizer.proprio(state)
-        return features if self.proprio == "position_velocity" else features[..., : state.shape[-1] // 2]
+        n = state.shape[-1] // 2
+        if self.proprio == "position_velocity":
+            return features
+        if self.proprio == "position":
+            return features[:, :n]
+        return np.concatenate([features[:, :n], normalizer.actions(task_space_chunk(robot, state[:, :n]))], axis=1)
 
 
 @dataclass(frozen=True)
 class Normalizer:
-    """Affine normalization (x - mean) / std of actions and proprio, from dataset statistics."""
+    """Affine normalization (x - mean) / std of actions, proprio, commands and object tokens,
+    from dataset statistics.
+
+    object_mean, object_std: (d_v,) statistics of one object token, pooled over every real object
+    row of the dataset; None (bundles trained before they existed) leaves the tokens raw.
+    """
 
     action_mean: np.ndarray
     action_std: np.ndarray
@@ -102,16 +131,39 @@ class Normalizer:
     proprio_std: np.ndarray
     command_mean: np.ndarray
     command_std: np.ndarray
+    object_mean: np.ndarray | None = None
+    object_std: np.ndarray | None = None
 
     @classmethod
     def from_stats(cls, stats: dict, action_space: str) -> "Normalizer":
+        """Actions, proprio and commands from a dataset's stats.json (objects left raw); the
+        action floor is STD_FLOOR, ROTATION_STD_FLOOR on task-space rotation entries."""
         column = "action.task" if action_space == "task" else "action"
 
-        def pair(name):
-            return np.array(stats[name]["mean"]), np.maximum(np.array(stats[name]["std"]), STD_FLOOR)
+        def pair(name, floor=STD_FLOOR):
+            return np.array(stats[name]["mean"]), np.maximum(np.array(stats[name]["std"]), floor)
 
-        (am, asd), (pm, psd), (cm, csd) = pair(column), pair("observation.state"), pair("action")
+        (am, asd), (pm, psd) = pair(column, _action_floor(stats, column)), pair("observation.state")
+        cm, csd = pair("action")
         return cls(am, asd, pm, psd, cm, csd)
+
+    @classmethod
+    def from_dataset(cls, dataset: Dataset, action_space: str, n_objects: int) -> "Normalizer":
+        """`from_stats` of the dataset, plus object-token statistics pooled over its real object
+        rows (the episodes' objects hold n_objects rows per frame, zero rows for padding)."""
+        rows = [e.objects.reshape(e.length * n_objects, -1) for e in dataset.episodes]
+        tokens = np.concatenate(rows) if rows else np.zeros((0, 1))
+        real = tokens[np.any(tokens != 0, axis=1)].astype(np.float64)
+        if not len(real):
+            raise PairError(f"{dataset.root}: no object rows to normalize object tokens with")
+        base = cls.from_stats(dataset.stats, action_space)
+        return dataclasses.replace(base, object_mean=real.mean(0), object_std=np.maximum(real.std(0), STD_FLOOR))
+
+    def objects(self, tokens: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Normalized object tokens (..., N, d_v); rows where mask (..., N) is False stay zero."""
+        if self.object_mean is None:
+            return tokens
+        return np.where(mask[..., None], (tokens - self.object_mean) / self.object_std, 0.0)
 
     def actions(self, x: np.ndarray) -> np.ndarray:
         return (x - self.action_mean) / self.action_std
@@ -126,11 +178,21 @@ class Normalizer:
         return (x - self.command_mean) / self.command_std
 
     def to_json(self) -> str:
-        return json.dumps({k: v.tolist() for k, v in asdict(self).items()})
+        return json.dumps({k: None if v is None else v.tolist() for k, v in asdict(self).items()})
 
     @classmethod
     def from_json(cls, text: str) -> "Normalizer":
-        return cls(**{k: np.array(v) for k, v in json.loads(text).items()})
+        return cls(**{k: None if v is None else np.array(v) for k, v in json.loads(text).items()})
+
+
+def _action_floor(stats: dict, column: str) -> np.ndarray:
+    """Per-entry std floor of an action column: ROTATION_STD_FLOOR on the 6D rotation entries
+    of task-space actions (d_a = ARM_DIM per arm: x, y, z, r6_0..5, gripper), else STD_FLOOR."""
+    floor = np.full(len(stats[column]["std"]), STD_FLOOR)
+    if column == "action.task":
+        for offset in range(0, len(floor), ARM_DIM):
+            floor[offset + 3 : offset + 9] = ROTATION_STD_FLOOR
+    return floor
 
 
 @dataclass(frozen=True)
@@ -232,6 +294,7 @@ def build_pairs(
         ids, mask = tokenizer.encode([episode.instruction], length=layout.max_instruction)
         objects = episode.objects.reshape(episode.length, n_objects, -1)
         present = np.any(objects != 0, axis=-1)  # (length, N)
+        proprio = layout.proprio_features(episode.state, normalizer, robot)  # (length, d_p)
         for k in layout.delays:
             for r in range(0, episode.length - k, request_stride):
                 start = r + k if layout.alignment == "handoff" else r
@@ -246,9 +309,9 @@ def build_pairs(
                 prefix_index = np.minimum(np.arange(r, r + H), episode.length - 1)
                 rows["instruction"].append(ids[0].numpy())
                 rows["instruction_mask"].append(mask[0].numpy())
-                rows["visual"].append(objects[steps])
+                rows["visual"].append(normalizer.objects(objects[steps], present[steps]))
                 rows["visual_mask"].append(present[steps] & valid[:, None])
-                rows["proprio"].append(layout.proprio_features(episode.state[steps], normalizer))
+                rows["proprio"].append(proprio[steps])
                 rows["executed"].append(normalizer.commands(episode.servo_command[steps]))
                 rows["history_mask"].append(valid)
                 rows["handoff"].append(handoff.features)

@@ -71,7 +71,7 @@ def make_policy(
             action_dim=d_a,
             n_channels=n,
             d_v=TOKEN_DIM,
-            d_p=layout.proprio_dim(n),
+            d_p=layout.proprio_dim(robot.spec),
             vocab_size=tokenizer.vocab_size,
             history=layout.history,
             expert_layers=size.layers,
@@ -84,7 +84,7 @@ def make_policy(
     flow = FlowMatchingConfig(
         d_a=d_a,
         d_v=TOKEN_DIM,
-        d_p=layout.proprio_dim(n),
+        d_p=layout.proprio_dim(robot.spec),
         n=n,
         vocab_size=tokenizer.vocab_size,
         H=layout.horizon,
@@ -137,7 +137,7 @@ def train(
     alignment = "handoff" if kind == "bicpo" else "request"
     layout = PairLayout(alignment=alignment, proprio=proprio)
     tokenizer = suite_tokenizer(robot_name)
-    normalizer = Normalizer.from_stats(dataset.stats, layout.action_space)
+    normalizer = Normalizer.from_dataset(dataset, layout.action_space, MAX_OBJECTS)
     pairs = build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS)
     train_pairs, val_pairs = pairs.split(0.1, seed)
     policy = make_policy(kind, robot, layout, tokenizer, size, variant)
