@@ -113,15 +113,23 @@ def _correction(job: tuple[str, int, int, str]) -> Episode | None:
 
 
 def record_corrections(
-    bundle_path: str | Path, count: int, *, seed: int, max_takeover: int, workers: int, suite: str = "panda"
+    bundle_path: str | Path,
+    count: int,
+    *,
+    seed: int,
+    max_takeover: int,
+    workers: int,
+    suite: str = "panda",
+    first: int = 0,
 ) -> list[Episode]:
     """`count` correction episodes in fresh scenes, the takeover request drawn uniformly from
-    1..max_takeover; returns the ones the expert finished (successful, labelled)."""
-    if max_takeover < 1:
-        raise CorrectionError(f"max_takeover = {max_takeover}, expected >= 1")
-    rng = np.random.default_rng([seed, 2])
-    jobs = [
-        (str(bundle_path), CORRECTION_SEED_OFFSET + seed * 1_000_003 + i, int(rng.integers(1, max_takeover + 1)), suite)
-        for i in range(count)
-    ]
+    1..max_takeover; returns the ones the expert finished (successful, labelled).
+
+    first: index of the first scene, so that a later round of corrections (driven by a policy
+    trained on the earlier rounds) records scenes the earlier rounds did not."""
+    if max_takeover < 1 or first < 0:
+        raise CorrectionError(f"max_takeover = {max_takeover}, first = {first}: expected >= 1 and >= 0")
+    rng = np.random.default_rng([seed, 2, first])
+    base = CORRECTION_SEED_OFFSET + seed * 1_000_003 + first
+    jobs = [(str(bundle_path), base + i, int(rng.integers(1, max_takeover + 1)), suite) for i in range(count)]
     return [e for e in generate_episodes(_correction, jobs, workers=workers) if e is not None and e.success]

@@ -4,8 +4,9 @@
 
 1. demonstrations: scripted experts in the task suite, through the executor (delay k = 4),
    in worker processes (`bicpo_wbc.data.generate_episodes`); failed episodes are dropped;
-2. correction episodes: a first BICPO-VLA imitation policy drives, the expert takes over and
-   finishes (`bicpo_wbc.corrections`), added to the demonstrations; on them, imitation and
+2. correction episodes, in rounds: a BICPO-VLA imitation policy trained on the data so far
+   drives, the expert takes over and finishes (`bicpo_wbc.corrections`), added to the
+   demonstrations; on them, imitation and
    continuation warm-up of BICPO-VLA and imitation of the flow-matching host and of Legato
    (`bicpo_wbc.train.imitation`); RTC is the host with inference-time guidance;
 3. preference stages, one per reference policy (BICPO-VLA after its warm-up, flow matching, RTC,
@@ -94,11 +95,16 @@ class PipelineConfig:
         dpo_episodes: episodes of 160 cycles whose requests each preference stage records.
         dpo_steps: optimizer steps of every DPO and SFT run.
         workers: processes that record demonstrations.
-        corrections: correction episodes (`bicpo_wbc.corrections`) recorded with a first
-            BICPO-VLA imitation policy (trained at the main budget on the demonstrations) and
-            added to the demonstrations every policy is then trained on; 0 trains them on the
-            demonstrations alone.
-        max_takeover: the last request the first policy may drive before the expert takes over.
+        corrections: correction episodes (`bicpo_wbc.corrections`) per round, added to the
+            demonstrations every policy is then trained on; 0 trains them on the demonstrations
+            alone.
+        max_takeover: one round of corrections per entry, each the last request the round's
+            policy may drive before the expert takes over. Round j's policy is a BICPO-VLA
+            imitation policy trained on the demonstrations and the corrections of the rounds
+            before it; later rounds, driven by better policies, reach the later phases of a
+            task (grasp, carry, place) before the expert takes over, so they may drive longer.
+        correction_steps: imitation steps of each round's policy (the main budget's learning
+            rate, proprio features and history dropout).
         legato: build Legato and its preference stage.
         ablations: build table 4's variants, at `ablation` (the budget the variants and their
             own full model share, smaller than the main one).
@@ -116,7 +122,8 @@ class PipelineConfig:
     dpo_steps: int = 150
     workers: int = 2
     corrections: int = 720
-    max_takeover: int = 15
+    max_takeover: tuple[int, ...] = (15, 30)
+    correction_steps: int = 3000
     legato: bool = True
     ablations: bool = True
     ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4, proprio="position_velocity")
@@ -184,24 +191,31 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
 
 
 def corrected_demonstrations(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> Path:
-    """The demonstrations plus `config.corrections` correction episodes, in `out/corrected`.
+    """The demonstrations plus `config.corrections` correction episodes per round of
+    `config.max_takeover`, in `out/corrected-<last round>`.
 
-    The correction episodes are driven by a first BICPO-VLA imitation policy (`out/bicpo-first`,
-    the main budget's imitation stage on the demonstrations alone), the expert taking over after
-    1..max_takeover requests."""
-    corrected = out / "corrected"
-    if (corrected / "meta" / "info.json").is_file():
-        return corrected
-    budget = config.bicpo
-    first = out / "bicpo-first"
-    if not _done(first / "imitation"):
-        train("bicpo", robot, data, first, steps=budget.steps, warmup_steps=0, lr=budget.lr, proprio=budget.proprio,
-              history_dropout=budget.history_dropout, seed=seed, batch_size=config.batch_size, size=config.size)  # fmt: skip
-    episodes = record_corrections(first / "imitation", config.corrections, seed=seed, max_takeover=config.max_takeover,
-                                  workers=config.workers, suite=robot)  # fmt: skip
+    Round j's episodes are driven by a BICPO-VLA imitation policy (`out/bicpo-round-j`) trained on
+    `out/corrected-<j-1>` (the demonstrations for j = 1), each round in scenes of its own;
+    `out/corrected-j` holds everything up to round j. A finished round is not recorded again."""
+    if not config.max_takeover:
+        raise ValueError("PipelineConfig.max_takeover is empty: no round of corrections to record")
+    budget, train_data = config.bicpo, data
     demos = load_dataset(data, with_stats=False)
-    print(f"corrections: {len(episodes)} of {config.corrections} episodes finished by the expert")
-    return write_dataset(corrected, list(demos.episodes) + episodes, robot=robot, fps=demos.info["fps"])
+    for j, max_takeover in enumerate(config.max_takeover, start=1):
+        corrected = out / f"corrected-{j}"
+        if not (corrected / "meta" / "info.json").is_file():
+            policy = out / f"bicpo-round-{j}"
+            if not _done(policy / "imitation"):
+                train("bicpo", robot, train_data, policy, steps=config.correction_steps, warmup_steps=0, lr=budget.lr,
+                      proprio=budget.proprio, history_dropout=budget.history_dropout, seed=seed,
+                      batch_size=config.batch_size, size=config.size)  # fmt: skip
+            episodes = record_corrections(policy / "imitation", config.corrections, seed=seed, max_takeover=max_takeover,
+                                          workers=config.workers, suite=robot, first=(j - 1) * config.corrections)  # fmt: skip
+            print(f"corrections, round {j}: {len(episodes)} of {config.corrections} episodes finished by the expert")
+            earlier = load_dataset(train_data, with_stats=False).episodes
+            write_dataset(corrected, list(earlier) + episodes, robot=robot, fps=demos.info["fps"])
+        train_data = corrected
+    return train_data
 
 
 def preference_stage(
@@ -288,7 +302,9 @@ def main() -> None:
     parser.add_argument("--host-lr", type=float, default=defaults.host_lr)
     parser.add_argument("--dpo-steps", type=int, default=defaults.dpo_steps)
     parser.add_argument("--corrections", type=int, default=defaults.corrections,
-                        help="correction episodes for BICPO-VLA (0: demonstrations only)")
+                        help="correction episodes per round (0: demonstrations only)")
+    parser.add_argument("--correction-steps", type=int, default=defaults.correction_steps,
+                        help="imitation steps of the policy that drives each round of corrections")
     parser.add_argument("--no-legato", action="store_true", help="skip the Legato host")
     parser.add_argument("--no-ablations", action="store_true", help="skip table 4's variants")
     args = parser.parse_args()
@@ -297,7 +313,7 @@ def main() -> None:
         bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,
                                   proprio=args.proprio, history_dropout=args.history_dropout),
         host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, legato=not args.no_legato,
-        corrections=args.corrections,
+        corrections=args.corrections, correction_steps=args.correction_steps,
         ablations=not args.no_ablations,
     )  # fmt: skip
     print(build_all(args.robot, args.out, seed=args.seed, config=config))

@@ -46,3 +46,23 @@ def test_a_correction_episode_labels_the_expert_cycles_after_the_policys():
 def test_only_handoff_aligned_policies_drive_corrections():
     with pytest.raises(CorrectionError, match="'request'-aligned"):
         correction_episode(PANDA / "flow-matching", seed=3, takeover=2)
+
+
+def test_each_round_of_corrections_records_scenes_of_its_own(monkeypatch):
+    import bicpo_wbc.corrections as corrections
+
+    jobs = {}
+
+    def fake_generate(make, round_jobs, workers):
+        jobs[len(jobs)] = round_jobs
+        return [None, SimpleNamespace(success=False), SimpleNamespace(success=True)]
+
+    monkeypatch.setattr(corrections, "generate_episodes", fake_generate)
+    kept = corrections.record_corrections("b", 4, seed=0, max_takeover=6, workers=1)
+    corrections.record_corrections("b", 4, seed=0, max_takeover=6, workers=1, first=4)
+    assert len(kept) == 1 and kept[0].success  # only the episodes the expert finished
+    seeds = [[job[1] for job in jobs[r]] for r in (0, 1)]
+    assert seeds[1] == [s + 4 for s in seeds[0]] and not set(seeds[0]) & set(seeds[1])
+    assert all(1 <= job[2] <= 6 for r in (0, 1) for job in jobs[r])
+    with pytest.raises(CorrectionError, match="first = -1"):
+        corrections.record_corrections("b", 4, seed=0, max_takeover=6, workers=1, first=-1)

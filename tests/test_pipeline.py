@@ -98,26 +98,33 @@ def test_every_ablation_variant_builds_a_distinct_policy():
         make_policy("legato", robot, PairLayout(), tokenizer, TINY, {"use_haar": False})
 
 
-def test_the_corrected_demonstrations_add_the_labelled_corrections_once(demos, tmp_path, monkeypatch):
+def test_the_corrected_demonstrations_add_each_round_of_labelled_corrections_once(demos, tmp_path, monkeypatch):
     calls = []
 
     def fake_train(kind, robot, data, out, **kwargs):
-        calls.append(("train", kind, data, kwargs["warmup_steps"]))
+        calls.append(("train", kind, data, kwargs["warmup_steps"], kwargs["steps"]))
         (out / "imitation").mkdir(parents=True)
         (out / "imitation" / "bundle.json").write_text("{}")
 
-    correction = dataclasses.replace(moving_episode(make_scene("panda"), 7), labelled_from=10)
-
     def fake_record(bundle, count, **kwargs):
-        calls.append(("record", bundle, count, kwargs["max_takeover"]))
-        return [correction]
+        calls.append(("record", bundle, count, kwargs["max_takeover"], kwargs["first"]))
+        return [dataclasses.replace(moving_episode(make_scene("panda"), 7 + kwargs["first"]), labelled_from=10)]
 
     monkeypatch.setattr(pipeline, "train", fake_train)
     monkeypatch.setattr(pipeline, "record_corrections", fake_record)
-    config = PipelineConfig(corrections=5, max_takeover=4)
+    config = PipelineConfig(corrections=5, max_takeover=(4, 9), correction_steps=11)
     corrected = pipeline.corrected_demonstrations("panda", demos, tmp_path, seed=0, config=config)
-    assert calls == [("train", "bicpo", demos, 0), ("record", tmp_path / "bicpo-first" / "imitation", 5, 4)]
+    assert corrected == tmp_path / "corrected-2"
+    assert calls == [
+        ("train", "bicpo", demos, 0, 11),
+        ("record", tmp_path / "bicpo-round-1" / "imitation", 5, 4, 0),
+        ("train", "bicpo", tmp_path / "corrected-1", 0, 11),  # round 2's policy learns from round 1
+        ("record", tmp_path / "bicpo-round-2" / "imitation", 5, 9, 5),  # in scenes of its own
+    ]
+    assert [e.labelled_from for e in load_dataset(tmp_path / "corrected-1").episodes] == [0, 0, 10]
     episodes = load_dataset(corrected).episodes
-    assert len(episodes) == 3 and [e.labelled_from for e in episodes] == [0, 0, 10]
+    assert len(episodes) == 4 and [e.labelled_from for e in episodes] == [0, 0, 10, 10]
     assert pipeline.corrected_demonstrations("panda", demos, tmp_path, seed=0, config=config) == corrected
-    assert len(calls) == 2  # the second call finds the dataset and builds nothing
+    assert len(calls) == 4  # the second call finds the datasets and builds nothing
+    with pytest.raises(ValueError, match="no round"):
+        pipeline.corrected_demonstrations("panda", demos, tmp_path, seed=0, config=PipelineConfig(max_takeover=()))
