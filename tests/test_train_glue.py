@@ -76,6 +76,10 @@ def test_pose_proprio_is_the_position_and_its_normalized_forward_kinematics(data
     np.testing.assert_allclose(pose[1, :3], hand[:3, 3], atol=1e-9)
     assert np.linalg.norm(pose[1, :3] - pose[0, :3]) > 0.01  # the episode moves the hand
     assert np.allclose(PairLayout(proprio="position").proprio_features(state, normalizer, panda), features[:, :n])
+    past = state.copy()
+    past[:, n - 1] = panda.spec.position_max[n - 1] + 1e-6  # a measured gripper a hair past its limit
+    at_limit = PairLayout(proprio="position_pose").proprio_features(past, normalizer, panda)
+    assert np.isfinite(at_limit).all() and np.allclose(at_limit[:, n : n + 9], features[:, n : n + 9])
 
 
 def test_object_tokens_normalize_over_the_real_rows_and_padding_stays_zero(dataset, panda):

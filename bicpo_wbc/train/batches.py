@@ -113,7 +113,10 @@ class PairLayout:
             return features
         if self.proprio == "position":
             return features[:, :n]
-        return np.concatenate([features[:, :n], normalizer.actions(task_space_chunk(robot, state[:, :n]))], axis=1)
+        # a measured position may lie a rounding error (float32 storage) or a contact's push past
+        # its limit, where the forward kinematics refuse it: the pose at the limit stands in
+        q = np.clip(state[:, :n], robot.spec.position_min, robot.spec.position_max)
+        return np.concatenate([features[:, :n], normalizer.actions(task_space_chunk(robot, q))], axis=1)
 
 
 @dataclass(frozen=True)
