@@ -75,7 +75,7 @@ class Budget:
     steps: int
     warmup_steps: int
     lr: float
-    proprio: str = "position"
+    proprio: str = "position_pose"
     history_dropout: float = 0.0
 
 
