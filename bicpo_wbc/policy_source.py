@@ -104,7 +104,7 @@ class PolicySource:
             proprio=as_tensor([s[2] for s in steps]),
             executed=as_tensor([self.normalizer.commands(s[3]) for s in steps]),
             history_mask=as_tensor(valid, torch.bool),
-            handoff=as_tensor(request.handoff.features * self._handoff_scale),
+            handoff=as_tensor(self.normalizer.handoff(request.handoff.features) * self._handoff_scale),
             prefix=as_tensor(prefix[index]),
             delay=torch.tensor([request.delay]),
         )

@@ -19,6 +19,7 @@ from bicpo_wbc.train.batches import (
     PairLayout,
     build_pairs,
     history_steps,
+    with_handoff_normalized,
 )
 from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
@@ -117,6 +118,26 @@ def test_normalizer_json_round_trip_and_older_bundles_keep_raw_object_tokens(dat
     assert Normalizer.from_json(Normalizer.from_stats(dataset.stats, "task").to_json()).object_std is None
 
 
+def test_handoff_features_are_normalized_by_the_pairs_own_statistics(dataset, panda):
+    raw_normalizer = Normalizer.from_stats(dataset.stats, "task")
+    layout = PairLayout(delays=(3, 5))
+    raw = build_pairs(dataset, panda, suite_tokenizer("panda"), raw_normalizer, layout, n_objects=MAX_OBJECTS)
+    pairs, normalizer = with_handoff_normalized(raw, raw_normalizer)
+    std = np.maximum(raw.handoff.astype(np.float64).std(0), STD_FLOOR)
+    np.testing.assert_allclose(normalizer.handoff_std, std)
+    np.testing.assert_allclose(pairs.handoff, (raw.handoff - normalizer.handoff_mean) / std, atol=1e-4)
+    moving = raw.handoff.std(0) > STD_FLOOR
+    np.testing.assert_allclose(pairs.handoff.mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(pairs.handoff.std(0)[moving], 1.0, atol=1e-3)
+    np.testing.assert_array_equal(pairs.target, raw.target)  # nothing else changes
+    again = build_pairs(dataset, panda, suite_tokenizer("panda"), normalizer, layout, n_objects=MAX_OBJECTS)
+    np.testing.assert_allclose(again.handoff, pairs.handoff, atol=1e-5)  # what a bundle's replay builds
+    with pytest.raises(PairError, match="normalized already"):
+        with_handoff_normalized(pairs, normalizer)
+    loaded = Normalizer.from_json(normalizer.to_json())
+    np.testing.assert_array_equal(loaded.handoff_std, normalizer.handoff_std)
+
+
 def test_task_space_rotation_entries_have_their_own_std_floor(dataset):
     stats = json.loads(json.dumps(dataset.stats))
     stats["action.task"]["std"] = [0.0] * 10
@@ -183,7 +204,8 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
     n, home = panda.spec.n, task_space_chunk(panda, panda.spec.home[None])[0]
     std = np.r_[[0.005] * 3, [0.01] * 6, [0.001]]
     normalizer = Normalizer(home, std, np.full(2 * n, 0.1), np.full(2 * n, 0.5), panda.spec.home, np.full(n, 0.3),
-                            object_mean=np.full(TOKEN_DIM, 0.2), object_std=np.full(TOKEN_DIM, 0.05))  # fmt: skip
+                            object_mean=np.full(TOKEN_DIM, 0.2), object_std=np.full(TOKEN_DIM, 0.05),
+                            handoff_mean=np.full(6 * n, 0.1), handoff_std=np.full(6 * n, 2.0))  # fmt: skip
     torch.manual_seed(0)
     bundle = Bundle("panda", "bicpo", make_policy("bicpo", panda, layout, tokenizer, ModelSize(32, 2, 1)), tokenizer,
                     normalizer, layout, handoff_active=True)  # fmt: skip

@@ -126,6 +126,11 @@ class Normalizer:
 
     object_mean, object_std: (d_v,) statistics of one object token, pooled over every real object
     row of the dataset; None (bundles trained before they existed) leaves the tokens raw.
+    handoff_mean, handoff_std: (6n,) statistics of the rolled handoff features [h_{r+k}; dh]
+    over the training pairs (`with_handoff_stats`); None leaves them raw. Raw, the features mix
+    radians, rad/s and rad/s^2: accelerations of up to 20 rad/s^2 (40 in dh) beside positions
+    and displacements of a few hundredths, so the projector's layer norms saw mostly the
+    acceleration.
     """
 
     action_mean: np.ndarray
@@ -136,6 +141,8 @@ class Normalizer:
     command_std: np.ndarray
     object_mean: np.ndarray | None = None
     object_std: np.ndarray | None = None
+    handoff_mean: np.ndarray | None = None
+    handoff_std: np.ndarray | None = None
 
     @classmethod
     def from_stats(cls, stats: dict, action_space: str) -> "Normalizer":
@@ -161,6 +168,17 @@ class Normalizer:
             raise PairError(f"{dataset.root}: no object rows to normalize object tokens with")
         base = cls.from_stats(dataset.stats, action_space)
         return dataclasses.replace(base, object_mean=real.mean(0), object_std=np.maximum(real.std(0), STD_FLOOR))
+
+    def with_handoff_stats(self, features: np.ndarray) -> "Normalizer":
+        """This normalizer with handoff statistics from raw handoff features (P, 6n)."""
+        if features.ndim != 2 or not len(features):
+            raise PairError(f"handoff features of shape {features.shape}: expected (P > 0, 6n)")
+        x = features.astype(np.float64)
+        return dataclasses.replace(self, handoff_mean=x.mean(0), handoff_std=np.maximum(x.std(0), STD_FLOOR))
+
+    def handoff(self, features: np.ndarray) -> np.ndarray:
+        """Normalized handoff features (..., 6n) (raw without handoff statistics)."""
+        return features if self.handoff_mean is None else (features - self.handoff_mean) / self.handoff_std
 
     def objects(self, tokens: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Normalized object tokens (..., N, d_v); rows where mask (..., N) is False stay zero."""
@@ -271,6 +289,16 @@ INPUT_FIELDS = ("instruction", "instruction_mask", "visual", "visual_mask", "pro
 _FIELDS = (*INPUT_FIELDS, "target", "referents")
 
 
+def with_handoff_normalized(pairs: Pairs, normalizer: Normalizer) -> tuple[Pairs, Normalizer]:
+    """Pairs built with raw handoff features (a normalizer without handoff statistics), and that
+    normalizer: the pairs with their handoff features normalized by their own statistics, and
+    the normalizer holding them (what a policy trained on these pairs must be deployed with)."""
+    if normalizer.handoff_mean is not None:
+        raise PairError("the pairs' handoff features are normalized already")
+    fitted = normalizer.with_handoff_stats(pairs.handoff)
+    return dataclasses.replace(pairs, handoff=fitted.handoff(pairs.handoff).astype(np.float32)), fitted
+
+
 def history_steps(request: int, layout: PairLayout) -> tuple[np.ndarray, np.ndarray]:
     """Cycles (T,) of the history steps ending at `request`, clamped at 0, and their mask."""
     steps = request - layout.stride * np.arange(layout.history - 1, -1, -1)
@@ -317,7 +345,7 @@ def build_pairs(
                 rows["proprio"].append(proprio[steps])
                 rows["executed"].append(normalizer.commands(episode.servo_command[steps]))
                 rows["history_mask"].append(valid)
-                rows["handoff"].append(handoff.features)
+                rows["handoff"].append(normalizer.handoff(handoff.features))
                 rows["prefix"].append(normalizer.actions(actions[prefix_index]))
                 rows["delay"].append(k)
                 rows["target"].append(normalizer.actions(actions[index]))

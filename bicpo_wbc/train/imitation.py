@@ -23,7 +23,7 @@ import robots
 from bicpo_wbc.data import load_dataset
 from bicpo_wbc.sim import all_tasks, make_scene
 from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
-from bicpo_wbc.train.batches import Normalizer, PairLayout, Pairs, build_pairs
+from bicpo_wbc.train.batches import Normalizer, PairLayout, Pairs, build_pairs, with_handoff_normalized
 from bicpo_wbc.train.bundle import load_bundle, save_bundle
 from policies.bicpo_vla import BicpoConfig, BicpoVLA
 from policies.encoders import WordTokenizer
@@ -138,7 +138,9 @@ def train(
     layout = PairLayout(alignment=alignment, proprio=proprio)
     tokenizer = suite_tokenizer(robot_name)
     normalizer = Normalizer.from_dataset(dataset, layout.action_space, MAX_OBJECTS)
-    pairs = build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS)
+    pairs, normalizer = with_handoff_normalized(
+        build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS), normalizer
+    )
     train_pairs, val_pairs = pairs.split(0.1, seed)
     policy = make_policy(kind, robot, layout, tokenizer, size, variant)
     warmup = steps if warmup_steps is None else warmup_steps
