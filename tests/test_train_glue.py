@@ -212,10 +212,15 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
     rng = np.random.default_rng(3)
     scene.reset(rng)
     task = sample_task(scene, rng)
-    sources = []
+    sources, requests_seen = [], []
+
+    class Remembering(RecordingSource):
+        def __call__(self, request):
+            requests_seen.append(request)
+            return super().__call__(request)
 
     def factory(scene, task, rng):
-        sources.append(bundle_source(bundle, scene, task.instruction, source_class=RecordingSource))
+        sources.append(bundle_source(bundle, scene, task.instruction, source_class=Remembering))
         return sources[-1]
 
     mapper = ChunkIK(panda, policy_ik_config("panda")).mapper("task", accept_infeasible=True)
@@ -261,3 +266,6 @@ def test_history_dropout_cuts_the_history_to_the_request_step(dataset, panda):
     assert 10 < int(dropped.sum()) < 54  # about half of the 64
     with pytest.raises(PairError, match="history_dropout"):
         pairs.sampler(history_dropout=1.5)
+    silent = bundle_source(dataclasses.replace(bundle, handoff_active=False), scene, task.instruction)
+    assert not np.allclose(normalizer.handoff(np.zeros(6 * n)), 0.0)  # zero features do not normalize to zero
+    assert requests_seen and not silent.batch(requests_seen[-1]).handoff.any()  # trained without them: zeros
