@@ -236,6 +236,9 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
             atol = 1e-4 if name == "proprio" else 1e-5
             np.testing.assert_allclose(getattr(requests, name)[j], getattr(pairs, name)[cycle], atol=atol, err_msg=name)
         np.testing.assert_allclose(requests.handoff[j], pairs.handoff[cycle], atol=1e-5)
+    silent = bundle_source(dataclasses.replace(bundle, handoff_active=False), scene, task.instruction)
+    assert not np.allclose(normalizer.handoff(np.zeros(6 * n)), 0.0)  # zero features do not normalize to zero
+    assert requests_seen and not silent.batch(requests_seen[-1]).handoff.any()  # trained without them: zeros
 
 
 def test_pairs_target_only_the_expert_labelled_cycles(dataset, panda):
@@ -266,6 +269,3 @@ def test_history_dropout_cuts_the_history_to_the_request_step(dataset, panda):
     assert 10 < int(dropped.sum()) < 54  # about half of the 64
     with pytest.raises(PairError, match="history_dropout"):
         pairs.sampler(history_dropout=1.5)
-    silent = bundle_source(dataclasses.replace(bundle, handoff_active=False), scene, task.instruction)
-    assert not np.allclose(normalizer.handoff(np.zeros(6 * n)), 0.0)  # zero features do not normalize to zero
-    assert requests_seen and not silent.batch(requests_seen[-1]).handoff.any()  # trained without them: zeros
