@@ -69,12 +69,13 @@ ABLATIONS = {
 @dataclass(frozen=True)
 class Budget:
     """A BICPO-VLA training budget: imitation and warm-up optimizer steps, peak learning rate,
-    the proprio features of its layout (`PairLayout.proprio`) and its history dropout
-    (`Pairs.sampler`)."""
+    the warm-up's peak learning rate (None: the same), the proprio features of its layout
+    (`PairLayout.proprio`) and its history dropout (`Pairs.sampler`)."""
 
     steps: int
     warmup_steps: int
     lr: float
+    warmup_lr: float | None = None
     proprio: str = "position_pose"
     history_dropout: float = 0.0
 
@@ -113,7 +114,7 @@ class PipelineConfig:
 
     demonstrations: int = 720
     instructions_per_scene: int = 3
-    bicpo: Budget = Budget(steps=6000, warmup_steps=1500, lr=1e-3, history_dropout=0.3)
+    bicpo: Budget = Budget(steps=6000, warmup_steps=1500, lr=1e-3, warmup_lr=3e-4, history_dropout=0.3)
     host_steps: int = 3000
     host_lr: float = 1e-3
     batch_size: int = 64
@@ -165,7 +166,8 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
     if not _done(bundles / "bicpo-warmup"):
         budget = config.bicpo
         written = train("bicpo", robot, train_data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
-                        lr=budget.lr, proprio=budget.proprio, history_dropout=budget.history_dropout,
+                        lr=budget.lr, warmup_lr=budget.warmup_lr, proprio=budget.proprio,
+                        history_dropout=budget.history_dropout,
                         **kwargs)  # fmt: skip
         shutil.copytree(written["imitation"], bundles / "bicpo-imitation", dirs_exist_ok=True)
         shutil.copytree(written["warmup"], bundles / "bicpo-warmup", dirs_exist_ok=True)
@@ -276,7 +278,8 @@ def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, co
         run = out / "ablations" / name
         if not _done(run / "final"):
             train("bicpo", robot, data, run, steps=budget.steps, warmup_steps=budget.warmup_steps, lr=budget.lr,
-                  proprio=budget.proprio, history_dropout=budget.history_dropout, variant=variant, seed=seed,
+                  warmup_lr=budget.warmup_lr, proprio=budget.proprio, history_dropout=budget.history_dropout,
+                  variant=variant, seed=seed,
                   batch_size=config.batch_size, size=config.size)  # fmt: skip
         if name == "full" and not _done(bundles / "ablation-no-bicpo"):
             shutil.copytree(run / "final", bundles / "ablation-no-bicpo", dirs_exist_ok=True)
@@ -296,6 +299,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=defaults.bicpo.steps, help="BICPO-VLA imitation steps")
     parser.add_argument("--warmup-steps", type=int, default=defaults.bicpo.warmup_steps)
     parser.add_argument("--lr", type=float, default=defaults.bicpo.lr, help="BICPO-VLA peak learning rate")
+    parser.add_argument("--warmup-lr", type=float, default=defaults.bicpo.warmup_lr,
+                        help="BICPO-VLA warm-up peak learning rate")
     parser.add_argument("--proprio", choices=PROPRIO_KINDS, default=defaults.bicpo.proprio)
     parser.add_argument("--history-dropout", type=float, default=defaults.bicpo.history_dropout)
     parser.add_argument("--host-steps", type=int, default=defaults.host_steps)
@@ -311,7 +316,8 @@ def main() -> None:
     config = dataclasses.replace(
         defaults, demonstrations=args.demonstrations, instructions_per_scene=args.instructions_per_scene,
         bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,
-                                  proprio=args.proprio, history_dropout=args.history_dropout),
+                                  warmup_lr=args.warmup_lr, proprio=args.proprio,
+                                  history_dropout=args.history_dropout),
         host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, legato=not args.no_legato,
         corrections=args.corrections, correction_steps=args.correction_steps,
         ablations=not args.no_ablations,

@@ -269,3 +269,17 @@ def test_history_dropout_cuts_the_history_to_the_request_step(dataset, panda):
     assert 10 < int(dropped.sum()) < 54  # about half of the 64
     with pytest.raises(PairError, match="history_dropout"):
         pairs.sampler(history_dropout=1.5)
+
+
+def test_the_warm_up_stage_restarts_its_schedule_at_its_own_learning_rate(dataset, tmp_path):
+    from bicpo_wbc.train.imitation import train
+
+    written = train("bicpo", "panda", dataset.root, tmp_path, steps=2, warmup_steps=2, lr=1e-3, warmup_lr=2e-4,
+                    batch_size=4, size=ModelSize(16, 2, 1), progress=False)  # fmt: skip
+    assert set(written) == {"imitation", "warmup"}
+
+    def peak(stage):
+        lines = (tmp_path / f"trainer-{stage}" / "log.jsonl").read_text().splitlines()
+        return max(json.loads(line)["lr"] for line in lines if '"lr"' in line)
+
+    assert peak("imitation") == pytest.approx(1e-3) and peak("warmup") == pytest.approx(2e-4)

@@ -118,14 +118,15 @@ def train(
     size: ModelSize = ModelSize(),
     progress: bool = True,
     warmup_steps: int | None = None,
+    warmup_lr: float | None = None,
     variant: dict | None = None,
     proprio: str = "position_velocity",
     history_dropout: float = 0.0,
 ) -> dict[str, Path]:
     """Train `kind` on the demonstrations in `data`; returns the written bundle folders.
 
-    For BICPO-VLA, `warmup_steps` (default `steps`; 0 skips the stage) sets the warm-up stage's
-    budget, `variant` overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio
+    For BICPO-VLA, `warmup_steps` (default `steps`; 0 skips the stage) and `warmup_lr` (default
+    `lr`; its cosine schedule restarts there) set the warm-up stage's budget, `variant` overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio
     features (`PairLayout.proprio`), `history_dropout` the share of training pairs seen with
     their history cut to the request's step (`Pairs.sampler`), and an imitation bundle already
     in `out/imitation` is continued from instead of trained again."""
@@ -144,18 +145,19 @@ def train(
     train_pairs, val_pairs = pairs.split(0.1, seed)
     policy = make_policy(kind, robot, layout, tokenizer, size, variant)
     warmup = steps if warmup_steps is None else warmup_steps
-    stages = [("imitation", _without_handoff, False, steps)] + ([("warmup", lambda p: p, True, warmup)] if warmup else [])
+    warmup_stage = ("warmup", lambda p: p, True, warmup, lr if warmup_lr is None else warmup_lr)
+    stages = [("imitation", _without_handoff, False, steps, lr)] + ([warmup_stage] if warmup else [])
     if kind != "bicpo":
-        stages = [("imitation", lambda p: p, True, steps)]
+        stages = [("imitation", lambda p: p, True, steps, lr)]
     written = {}
     if kind == "bicpo" and (out / "imitation" / "bundle.json").is_file():
         policy.load_state_dict(load_bundle(out / "imitation", robot=robot_name, kind="bicpo").policy.state_dict())
         written["imitation"] = out / "imitation"
         stages = stages[1:]
-    for name, view, handoff_active, stage_steps in stages:
+    for name, view, handoff_active, stage_steps, stage_lr in stages:
         config = TrainerConfig(
             steps=stage_steps,
-            lr=lr,
+            lr=stage_lr,
             batch_size=batch_size,
             seed=seed,
             out_dir=str(out / f"trainer-{name}"),
