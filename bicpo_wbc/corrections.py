@@ -7,8 +7,9 @@ the scripted expert, which replans from the current scene and handoff state at e
 (`bicpo_wbc.sim.experts`), takes over and finishes the task. The recorded episode keeps the
 policy's cycles as history and marks the expert's first action (`Episode.labelled_from`), so that
 training pairs target only the expert's chunks (`build_pairs`). Aggregated with the
-demonstrations, these are one round of DAgger-style data aggregation with the expert as the
-labeller.
+demonstrations, each set is one round of DAgger-style data aggregation with the expert as the
+labeller; `bicpo_wbc.pipeline` runs several rounds, each driven by a policy trained on the
+earlier ones (`record_corrections(first=...)` keeps their scenes apart).
 
 Only handoff-aligned policies (BICPO-VLA) drive correction episodes: the expert's chunks start
 at the handoff cycle, and one executor run has one alignment.

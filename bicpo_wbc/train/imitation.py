@@ -126,10 +126,12 @@ def train(
     """Train `kind` on the demonstrations in `data`; returns the written bundle folders.
 
     For BICPO-VLA, `warmup_steps` (default `steps`; 0 skips the stage) and `warmup_lr` (default
-    `lr`; its cosine schedule restarts there) set the warm-up stage's budget, `variant` overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio
-    features (`PairLayout.proprio`), `history_dropout` the share of training pairs seen with
-    their history cut to the request's step (`Pairs.sampler`), and an imitation bundle already
-    in `out/imitation` is continued from instead of trained again."""
+    `lr`; its cosine schedule restarts there) set the warm-up stage's budget, `variant`
+    overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio features
+    (`PairLayout.proprio`), `history_dropout` the share of training pairs seen with their
+    history cut to the request's step (`Pairs.sampler`), and an imitation bundle already in
+    `out/imitation` is continued from instead of trained again. The bundles' normalizer holds
+    the dataset's statistics and the pairs' handoff statistics (`with_handoff_normalized`)."""
     torch.manual_seed(seed)
     robot = robots.load_robot(robot_name)
     dataset = load_dataset(data)
