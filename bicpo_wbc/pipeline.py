@@ -110,6 +110,8 @@ class PipelineConfig:
         ablations: build table 4's variants, at `ablation` (the budget the variants and their
             own full model share, smaller than the main one).
         candidates: how preference pairs are drawn and ranked (its seed is replaced by the run's).
+        dpo_beta_scale: every preference stage's beta is this over the mean energy of its pairs
+            (`bicpo_wbc.train.dpo`, energy normalization).
     """
 
     demonstrations: int = 720
@@ -129,6 +131,7 @@ class PipelineConfig:
     ablations: bool = True
     ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4, proprio="position_velocity")
     candidates: CandidateConfig = CandidateConfig()
+    dpo_beta_scale: float = 1.0
 
 
 def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int, instructions_per_scene: int = 1) -> Path:
@@ -260,8 +263,8 @@ def preference_stage(
     # BICPO-VLA generates with one expert evaluation per stage at tau = 1, the hosts integrate
     # the whole path: each is preferred where its sampler reads the velocity (DPOConfig.tau_range).
     tau_range = (1.0, 1.0) if bundle.kind == "bicpo" else (0.0, 1.0)
-    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=10.0 / max(energy, 1e-3), tau_range=tau_range,
-                    progress=False)  # fmt: skip
+    beta = config.dpo_beta_scale / max(energy, 1e-3)
+    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=beta, tau_range=tau_range, progress=False)
     save_derived(dpo_out, bundle, train_dpo(bundle.policy, pairs, requests, replay, dpo))
     if sft_out is not None:
         fresh = load_bundle(reference, robot=robot)
@@ -306,6 +309,8 @@ def main() -> None:
     parser.add_argument("--host-steps", type=int, default=defaults.host_steps)
     parser.add_argument("--host-lr", type=float, default=defaults.host_lr)
     parser.add_argument("--dpo-steps", type=int, default=defaults.dpo_steps)
+    parser.add_argument("--dpo-beta-scale", type=float, default=defaults.dpo_beta_scale,
+                        help="each preference stage's beta over its pairs' mean energy")
     parser.add_argument("--corrections", type=int, default=defaults.corrections,
                         help="correction episodes per round (0: demonstrations only)")
     parser.add_argument("--correction-steps", type=int, default=defaults.correction_steps,
@@ -318,7 +323,8 @@ def main() -> None:
         bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,
                                   warmup_lr=args.warmup_lr, proprio=args.proprio,
                                   history_dropout=args.history_dropout),
-        host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, legato=not args.no_legato,
+        host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps,
+        dpo_beta_scale=args.dpo_beta_scale, legato=not args.no_legato,
         corrections=args.corrections, correction_steps=args.correction_steps,
         ablations=not args.no_ablations,
     )  # fmt: skip

@@ -78,6 +78,26 @@ def test_the_preference_stage_writes_dpo_and_sft_from_the_same_pairs(kind, demos
         assert isinstance(base, BicpoVLA) and "generator.W_g.weight" in _changed(base, tuned)
 
 
+def test_the_preference_stage_sets_beta_from_its_pairs_mean_energy(demos, tmp_path, monkeypatch):
+    from bicpo_wbc.train import dpo as dpo_module
+
+    reference = _reference("bicpo", tmp_path / "reference")
+    seen = []
+
+    def capture(policy, pairs, requests, replay, config):
+        seen.append(config)
+        return policy
+
+    monkeypatch.setattr(dpo_module, "train_dpo", capture)
+    config = PipelineConfig(dpo_episodes=1, dpo_steps=3, candidates=CandidateConfig(margin=1e-6), dpo_beta_scale=2.5)
+    preference_stage("panda", reference, demos, tmp_path / "work", tmp_path / "dpo", None, seed=0, config=config)
+
+    pairs = PreferencePairs.load(tmp_path / "work" / "pairs")
+    energy = np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy]))
+    assert len(seen) == 1 and seen[0].beta == pytest.approx(2.5 / energy, rel=1e-9)
+    assert seen[0].tau_range == (1.0, 1.0)  # BICPO-VLA reads the velocity at tau = 1 only
+
+
 def test_a_derived_bundle_keeps_everything_but_the_weights(tmp_path):
     reference = load_bundle(_reference("rtc", tmp_path / "rtc"), robot="panda", kind="rtc")
     path = save_derived(tmp_path / "copy", reference, reference.policy)

@@ -16,11 +16,13 @@ Energy normalization. Every E is the policy's native `ChunkPolicy.energy`: a MEA
 chunk's H d_a elements of the squared velocity error (BicpoVLA: eq:energy, the mean of its two
 stage energies, each a mean over its elements). beta multiplies a difference of such per-element
 means, so beta Delta = 1 at a per-element shift of 1/beta relative to the reference, whatever H
-and d_a are. The default beta = 50 puts that shift at 0.02, a tenth of a mean energy of 0.2 (an
-assumed scale for a trained policy on normalized actions; an untrained one sits near 2). Measure
-the reference's scale E_s as the mean of PreferencePairs.preferred_energy and rejected_energy and
-set beta ~ 10 / E_s to keep that ratio. Over the 160 elements of a Panda chunk (H = 16, d_a = 10)
-beta = 50 is 50 / 160 ~ 0.3 per summed element.
+and d_a are. Measure the reference's scale E_s as the mean of PreferencePairs.preferred_energy
+and rejected_energy and set beta ~ 1 / E_s: beta Delta = 1 where the relative shift is one mean
+energy. The default beta = 10 is that for E_s = 0.1, the scale of the trained Panda bundles on
+normalized actions (an untrained policy sits near 2). A ten times larger beta (10 / E_s) drove
+BICPO-VLA's chunks away from the rejected candidates until its handoff costs doubled
+(docs/RESULTS.md). Over the 160 elements of a Panda chunk (H = 16, d_a = 10) beta = 10 is
+10 / 160 ~ 0.06 per summed element.
 
 What is trained (dpo_parameters):
 - BicpoVLA: only P_psi, W_g and the expert's self-attention, MLPs and head
@@ -68,7 +70,7 @@ class DPOConfig:
 
     Attributes:
         beta: the inverse temperature on Delta, a difference of per-element MEAN energies (see the
-            module docstring for the default 50).
+            module docstring for the default 10).
         lambda_plus: lambda_+, the weight of E(A+) (keeps the preferred chunk supported).
         lambda_replay: lambda_rep, the weight of the policy's own loss on demonstration pairs;
             0 runs without replay.
@@ -88,7 +90,7 @@ class DPOConfig:
         progress: show a tqdm bar.
     """
 
-    beta: float = 50.0
+    beta: float = 10.0
     lambda_plus: float = 1.0
     lambda_replay: float = 1.0
     steps: int = 1000
