@@ -82,7 +82,8 @@ class Budget:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Budgets of the pipeline (the defaults are what the shipped bundles were built with).
+    """Budgets of the pipeline (the defaults are what the shipped BICPO-VLA bundles were built
+    with; the shipped Panda hosts were trained before the third round, docs/RESULTS.md).
 
     Attributes:
         demonstrations: scripted-expert episodes attempted (failed ones are dropped).
@@ -116,7 +117,7 @@ class PipelineConfig:
 
     demonstrations: int = 720
     instructions_per_scene: int = 3
-    bicpo: Budget = Budget(steps=6000, warmup_steps=1500, lr=1e-3, warmup_lr=3e-4, history_dropout=0.3)
+    bicpo: Budget = Budget(steps=14000, warmup_steps=1500, lr=1e-3, warmup_lr=3e-4, history_dropout=0.3)
     host_steps: int = 3000
     host_lr: float = 1e-3
     batch_size: int = 64
@@ -125,7 +126,7 @@ class PipelineConfig:
     dpo_steps: int = 150
     workers: int = 2
     corrections: int = 720
-    max_takeover: tuple[int, ...] = (15, 30)
+    max_takeover: tuple[int, ...] = (15, 30, 40)
     correction_steps: int = 3000
     legato: bool = True
     ablations: bool = True
