@@ -119,6 +119,28 @@ def test_an_already_held_block_is_not_picked_again(panda_scene, panda_mapper):
     assert expert._first_stage() == [s.name for s in expert.stages].index("transport")
 
 
+def test_an_expert_taking_over_above_the_block_descends_without_rising_to_the_approach(panda_scene, panda_mapper):
+    panda_scene.reset(np.random.default_rng(4))
+    task, rng = sim.PickUp("green"), np.random.default_rng(4)
+    fresh = make_expert(panda_scene, task)
+    assert fresh.stages[fresh._first_stage()].name == "approach"  # from home: the whole pick
+    # the first expert stops 3.8 s in, halfway down its descent (cycles 64-88 of this scene)
+    partial = run_episode(panda_scene, task, expert_factory(), panda_mapper, FixedDelay(4), 8, 3.8, rng)
+    assert partial.success == (False,)
+    takeover = make_expert(panda_scene, task)
+    assert takeover.stages[takeover._first_stage()].name == "descend"
+    start = takeover.tcp(0)[2, 3]
+    heights = []
+
+    def before_lift(cycle):
+        if takeover.stages[takeover._span.index].name != "lift":
+            heights.append(takeover.tcp(0)[2, 3])
+
+    rest = run_episode(panda_scene, task, lambda *_: takeover, panda_mapper, FixedDelay(4), 8, 20.0, rng, on_cycle=before_lift)
+    assert rest.success == (True,)
+    assert len(heights) > 10 and max(heights) < start + 0.005  # it went on down (the approach is 8 cm higher)
+
+
 def test_bad_arguments_raise_typed_errors(panda_scene, panda_mapper):
     rng = np.random.default_rng(0)
     with pytest.raises(EpisodeError, match="at least one"):

@@ -19,7 +19,9 @@ hold before the next stage starts (the fingers have closed on the object and sto
 requirement that must keep holding while the stage runs (the object is still held, and off the
 table). When a requirement fails or a gate waits longer than `ExpertConfig.gate_timeout`, the
 expert plans anew from the scene as it is (which arm, from where; stages for an object already
-in hand are skipped), at most `ExpertConfig.retries` times, then holds.
+in hand are skipped, and so is an approach when the arm is in the column above the grasp or
+push pose already), at most `ExpertConfig.retries` times, then holds. A first request starts
+the plan the same way, so an expert that takes over from another source continues its descent.
 
 Motion. Between goals the end effector follows a quintic (minimum-jerk) trajectory in the 6D
 error e = [p - p_goal; log(R R_goal^T)] (m, rad), from the state at the handoff (pose, and the
@@ -81,6 +83,10 @@ class ExpertConfig:
         angular_speed: peak end-effector angular speed, rad/s.
         min_duration: shortest move, s.
         approach_height: height of the approach pose above a grasp or push pose, m.
+        column_radius, column_angle: a (re)started plan skips its approach when the end effector
+            is already in the column above the grasp or push pose: within column_radius (m) of
+            its xy, between it and approach_height above it, within column_angle (rad) of its
+            rotation, the gripper at the pose's opening (see `Expert.in_column`).
         lift_height: how far a grasped object is lifted, and the clearance it is carried at
             above its resting height, m.
         place_drop: an object is released this far above its resting place, m.
@@ -100,6 +106,8 @@ class ExpertConfig:
     angular_speed: float = 0.8
     min_duration: float = 0.3
     approach_height: float = 0.08
+    column_radius: float = 0.015
+    column_angle: float = 0.3
     lift_height: float = 0.1
     place_drop: float = 0.004
     push_distance: float = 0.105
@@ -235,7 +243,8 @@ class Stage:
         requires: must hold at every request while the stage runs, else the plan restarts.
         speed: peak linear speed of its motion, m/s (default: ExpertConfig.speed).
         skip: when the plan starts (or restarts), its leading stages whose `skip` holds are
-            skipped (a pick when the object is in hand already).
+            skipped (a pick when the object is in hand already, an approach when the arm is
+            above the grasp already).
     """
 
     name: str
@@ -514,6 +523,21 @@ class Expert:
         grip at an edge can drag an object along the table while both fingers touch it."""
         return self.held(name, arm) and height(self.scene, name) >= 0.02
 
+    def in_column(self, arm: int, pose: ArmGoal) -> bool:
+        """The arm's measured end effector is in the column above `pose` (a grasp or push pose):
+        horizontally within `column_radius` of it, from 5 mm below it to 1 cm over the approach
+        height above it, rotated within `column_angle` of it, and its gripper measured within a
+        quarter of the channel's range of the pose's opening. A plan that restarts there
+        descends from where the arm is instead of rising to the approach pose first: the
+        correction episodes' expert then continues a policy's descent as the demonstrations do."""
+        config, tcp = self.config, self.tcp(arm)
+        offset = tcp[:3, 3] - pose.position
+        above = -0.005 <= offset[2] <= config.approach_height + 0.01
+        turn = float(np.linalg.norm(Rotation.from_matrix(tcp[:3, :3] @ pose.rotation.T).as_rotvec()))
+        channel = self.grippers[arm].channel
+        opening = abs(self.scene.servo.measured_q()[channel] - pose.gripper) <= 0.25 * (self.open[arm] - self.closed[arm])
+        return above and float(np.linalg.norm(offset[:2])) <= config.column_radius and turn <= config.column_angle and opening
+
     def closed_on(self, name: str, arm: int) -> Callable[[], bool]:
         """Gate: the arm's fingers hold the object and have stopped moving."""
         channel = self.grippers[arm].channel
@@ -589,22 +613,26 @@ def _pick_stages(
     config, scene = expert.config, expert.scene
     height = expert.geometry.grasp_height if grasp_height is None else grasp_height
 
-    def grasp(entry: Goal, above: float, yaw: Callable[[np.ndarray], float]) -> Goal:
+    def pose(above: float, yaw: Callable[[np.ndarray], float]) -> ArmGoal:
         center = scene.position(name)
         rotation = expert.down(yaw(center))
         position = np.array([center[0], center[1], scene.rest_height(name) + height + above])
         position[:2] += toward_top * rotation[:2, 2]
-        return _set(entry, arm, ArmGoal(position, rotation, expert.open[arm]))
+        return ArmGoal(position, rotation, expert.open[arm])
+
+    def grasp(entry: Goal, above: float, yaw: Callable[[np.ndarray], float]) -> Goal:
+        return _set(entry, arm, pose(above, yaw))
 
     aligned = lambda center: expert.grasp_yaw(name, arm)
+    over = lambda: expert.in_column(arm, pose(0.0, aligned))
     if expert.geometry.pitch_first:
         natural = lambda center: expert.natural_yaw(arm, center)
         approach = [
-            Stage("approach", lambda entry: grasp(entry, config.approach_height, natural)),
-            Stage("align", lambda entry: grasp(entry, config.approach_height, aligned)),
+            Stage("approach", lambda entry: grasp(entry, config.approach_height, natural), skip=over),
+            Stage("align", lambda entry: grasp(entry, config.approach_height, aligned), skip=over),
         ]
     else:
-        approach = [Stage("approach", lambda entry: grasp(entry, config.approach_height, aligned))]
+        approach = [Stage("approach", lambda entry: grasp(entry, config.approach_height, aligned), skip=over)]
     return [
         *approach,
         Stage("descend", lambda entry: grasp(entry, 0.0, aligned), speed=config.fine_speed),
@@ -625,10 +653,15 @@ def _pick_stages(
 def _pick(
     expert: Expert, name: str, arm: int, grasp_height: float | None = None, toward_top: float = 0.0
 ) -> list[Stage]:
-    """`_pick_stages`, skipped at the plan's start when the arm already holds the object."""
+    """`_pick_stages`, skipped at the plan's start when the arm already holds the object (its
+    approach also when the arm is in the column above the grasp)."""
     held = lambda: expert.held(name, arm)
+
+    def skip(stage: Stage) -> Callable[[], bool]:
+        return held if stage.skip is None else lambda: held() or stage.skip()
+
     stages = _pick_stages(expert, name, arm, grasp_height, toward_top)
-    return [Stage(s.name, s.goal, s.gate, s.requires, s.speed, skip=held) for s in stages]
+    return [Stage(s.name, s.goal, s.gate, s.requires, s.speed, skip=skip(s)) for s in stages]
 
 
 def _carried(expert: Expert, name: str, arm: int, entry: Goal, center: np.ndarray, yaw: float) -> Goal:
@@ -802,8 +835,9 @@ def _panda_push(expert: Expert) -> tuple[Stage, ...]:
         travel = config.push_clearance + config.push_distance
         return _set(entry, 0, entry[0].moved(direction * travel))
 
+    over = lambda: expert.in_column(0, behind((), 0.0)[0])
     return (
-        Stage("approach", lambda entry: behind(entry, config.approach_height)),
+        Stage("approach", lambda entry: behind(entry, config.approach_height), skip=over),
         Stage("descend", lambda entry: behind(entry, 0.0), speed=config.fine_speed),
         Stage("push", pushed, speed=config.push_speed),
         Stage("back off", lambda entry: _set(entry, 0, entry[0].moved(-0.015 * direction)), speed=config.fine_speed),
