@@ -119,26 +119,34 @@ def test_an_already_held_block_is_not_picked_again(panda_scene, panda_mapper):
     assert expert._first_stage() == [s.name for s in expert.stages].index("transport")
 
 
-def test_an_expert_taking_over_above_the_block_descends_without_rising_to_the_approach(panda_scene, panda_mapper):
+@pytest.mark.parametrize(
+    "task, seconds, resumes, until",
+    [
+        (sim.PickUp("green"), 3.8, "descend", "lift"),  # halfway down to the grasp (cycles 64-88)
+        (sim.PlaceOnPad("green", "blue"), 9.0, "lower", "release"),  # halfway down to the pad (cycles 168-200)
+    ],
+)
+def test_an_expert_taking_over_above_its_goal_goes_on_down(panda_scene, panda_mapper, task, seconds, resumes, until):
     panda_scene.reset(np.random.default_rng(4))
-    task, rng = sim.PickUp("green"), np.random.default_rng(4)
+    rng = np.random.default_rng(4)
     fresh = make_expert(panda_scene, task)
-    assert fresh.stages[fresh._first_stage()].name == "approach"  # from home: the whole pick
-    # the first expert stops 3.8 s in, halfway down its descent (cycles 64-88 of this scene)
-    partial = run_episode(panda_scene, task, expert_factory(), panda_mapper, FixedDelay(4), 8, 3.8, rng)
+    assert fresh.stages[fresh._first_stage()].name == "approach"  # from home: the whole plan
+    partial = run_episode(panda_scene, task, expert_factory(), panda_mapper, FixedDelay(4), 8, seconds, rng)
     assert partial.success == (False,)
     takeover = make_expert(panda_scene, task)
-    assert takeover.stages[takeover._first_stage()].name == "descend"
+    assert takeover.stages[takeover._first_stage()].name == resumes
     start = takeover.tcp(0)[2, 3]
-    heights = []
+    heights, reached = [], []
 
-    def before_lift(cycle):
-        if takeover.stages[takeover._span.index].name != "lift":
+    def before(cycle):
+        reached.append(bool(reached and reached[-1]) or takeover.stages[takeover._span.index].name == until)
+        if not reached[-1]:
             heights.append(takeover.tcp(0)[2, 3])
 
-    rest = run_episode(panda_scene, task, lambda *_: takeover, panda_mapper, FixedDelay(4), 8, 20.0, rng, on_cycle=before_lift)
-    assert rest.success == (True,)
-    assert len(heights) > 10 and max(heights) < start + 0.005  # it went on down (the approach is 8 cm higher)
+    rest = run_episode(panda_scene, task, lambda *_: takeover, panda_mapper, FixedDelay(4), 8, 20.0, rng, on_cycle=before)
+    assert rest.success == (True,) and reached[-1]
+    # it went on down: rising to the approach (8 cm) or carrying height (10 cm) first would show here
+    assert len(heights) > 10 and max(heights) < start + 0.005
 
 
 def test_bad_arguments_raise_typed_errors(panda_scene, panda_mapper):

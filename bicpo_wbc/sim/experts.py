@@ -19,8 +19,8 @@ hold before the next stage starts (the fingers have closed on the object and sto
 requirement that must keep holding while the stage runs (the object is still held, and off the
 table). When a requirement fails or a gate waits longer than `ExpertConfig.gate_timeout`, the
 expert plans anew from the scene as it is (which arm, from where; stages for an object already
-in hand are skipped, and so is an approach when the arm is in the column above the grasp or
-push pose already), at most `ExpertConfig.retries` times, then holds. A first request starts
+in hand are skipped, and so is an approach or a carry when the arm is in the column above the
+grasp, push or placing pose already), at most `ExpertConfig.retries` times, then holds. A first request starts
 the plan the same way, so an expert that takes over from another source continues its descent.
 
 Motion. Between goals the end effector follows a quintic (minimum-jerk) trajectory in the 6D
@@ -83,10 +83,10 @@ class ExpertConfig:
         angular_speed: peak end-effector angular speed, rad/s.
         min_duration: shortest move, s.
         approach_height: height of the approach pose above a grasp or push pose, m.
-        column_radius, column_angle: a (re)started plan skips its approach when the end effector
-            is already in the column above the grasp or push pose: within column_radius (m) of
-            its xy, between it and approach_height above it, within column_angle (rad) of its
-            rotation, the gripper at the pose's opening (see `Expert.in_column`).
+        column_radius, column_angle: a (re)started plan skips its approach (carry) when the end
+            effector is already in the column above the grasp or push (placing) pose: within
+            column_radius (m) of its xy, at most approach_height (lift_height) above it, within
+            column_angle (rad) of its rotation (see `Expert.in_column`).
         lift_height: how far a grasped object is lifted, and the clearance it is carried at
             above its resting height, m.
         place_drop: an object is released this far above its resting place, m.
@@ -107,7 +107,7 @@ class ExpertConfig:
     min_duration: float = 0.3
     approach_height: float = 0.08
     column_radius: float = 0.015
-    column_angle: float = 0.3
+    column_angle: float = 0.8
     lift_height: float = 0.1
     place_drop: float = 0.004
     push_distance: float = 0.105
@@ -243,8 +243,8 @@ class Stage:
         requires: must hold at every request while the stage runs, else the plan restarts.
         speed: peak linear speed of its motion, m/s (default: ExpertConfig.speed).
         skip: when the plan starts (or restarts), its leading stages whose `skip` holds are
-            skipped (a pick when the object is in hand already, an approach when the arm is
-            above the grasp already).
+            skipped (a pick when the object is in hand already, an approach or a carry when the
+            arm is above the grasp or the placing pose already).
     """
 
     name: str
@@ -523,20 +523,30 @@ class Expert:
         grip at an edge can drag an object along the table while both fingers touch it."""
         return self.held(name, arm) and height(self.scene, name) >= 0.02
 
-    def in_column(self, arm: int, pose: ArmGoal) -> bool:
-        """The arm's measured end effector is in the column above `pose` (a grasp or push pose):
-        horizontally within `column_radius` of it, from 5 mm below it to 1 cm over the approach
-        height above it, rotated within `column_angle` of it, and its gripper measured within a
-        quarter of the channel's range of the pose's opening. A plan that restarts there
-        descends from where the arm is instead of rising to the approach pose first: the
-        correction episodes' expert then continues a policy's descent as the demonstrations do."""
+    def in_column(self, arm: int, pose: ArmGoal, height: float, *, gripper: bool = True) -> bool:
+        """The arm's measured end effector is in the column above `pose` (a grasp, push or
+        placing pose): horizontally within `column_radius` of it, from 5 mm below it to 1 cm over
+        `height` (m) above it, rotated within `column_angle` of it, and (`gripper`) its gripper
+        measured within a quarter of the channel's range of the pose's opening. A plan that
+        restarts there moves down from where the arm is instead of rising to the pose `height`
+        above first: the correction episodes' expert then continues a policy's descent as the
+        demonstrations do."""
         config, tcp = self.config, self.tcp(arm)
         offset = tcp[:3, 3] - pose.position
-        above = -0.005 <= offset[2] <= config.approach_height + 0.01
+        above = -0.005 <= offset[2] <= height + 0.01
         turn = float(np.linalg.norm(Rotation.from_matrix(tcp[:3, :3] @ pose.rotation.T).as_rotvec()))
         channel = self.grippers[arm].channel
-        opening = abs(self.scene.servo.measured_q()[channel] - pose.gripper) <= 0.25 * (self.open[arm] - self.closed[arm])
+        span = 0.25 * (self.open[arm] - self.closed[arm])
+        opening = not gripper or abs(self.scene.servo.measured_q()[channel] - pose.gripper) <= span
         return above and float(np.linalg.norm(offset[:2])) <= config.column_radius and turn <= config.column_angle and opening
+
+    def measured(self) -> Goal:
+        """Every arm's measured end-effector pose and gripper opening, as a goal."""
+        q = self.scene.servo.measured_q()
+        return tuple(
+            ArmGoal(tcp[:3, 3].copy(), tcp[:3, :3].copy(), float(q[g.channel]))
+            for tcp, g in ((self.tcp(a), g) for a, g in enumerate(self.grippers))
+        )
 
     def closed_on(self, name: str, arm: int) -> Callable[[], bool]:
         """Gate: the arm's fingers hold the object and have stopped moving."""
@@ -624,7 +634,7 @@ def _pick_stages(
         return _set(entry, arm, pose(above, yaw))
 
     aligned = lambda center: expert.grasp_yaw(name, arm)
-    over = lambda: expert.in_column(arm, pose(0.0, aligned))
+    over = lambda: expert.in_column(arm, pose(0.0, aligned), config.approach_height)
     if expert.geometry.pitch_first:
         natural = lambda center: expert.natural_yaw(arm, center)
         approach = [
@@ -682,7 +692,9 @@ def _place_stages(
     where: Callable[[], np.ndarray],
     hand_yaw: Callable[[float], float] = _keep_yaw,
 ) -> list[Stage]:
-    """Carry the held object above `where()` (its resting center (3,)), lower it, release, retreat.
+    """Carry the held object above `where()` (its resting center (3,)), lower it, release, retreat
+(the carry skipped at a plan's start when the arm holds the object in the column above its
+placing pose already).
 
     `hand_yaw` maps the hand's yaw at the stage's entry to the yaw it places at (a function of
     things that stay put while the object is carried, so that recomputing it is stable)."""
@@ -694,8 +706,11 @@ def _place_stages(
         yaw = hand_yaw(expert.hand_yaw(entry[arm].rotation))
         return _carried(expert, name, arm, entry, where() + (0.0, 0.0, above), yaw)
 
+    # held and already in the column above the placing pose: lower from there
+    lowering = lambda: held() and expert.in_column(arm, over(expert.measured(), config.place_drop)[arm],
+                                                   config.lift_height, gripper=False)  # fmt: skip
     return [
-        Stage("transport", lambda entry: over(entry, config.lift_height), requires=carried),
+        Stage("transport", lambda entry: over(entry, config.lift_height), requires=carried, skip=lowering),
         Stage("lower", lambda entry: over(entry, config.place_drop), requires=held, speed=config.fine_speed),
         Stage("release", lambda entry: _set(entry, arm, entry[arm].moved(gripper=expert.open[arm]))),
         Stage(
@@ -835,7 +850,7 @@ def _panda_push(expert: Expert) -> tuple[Stage, ...]:
         travel = config.push_clearance + config.push_distance
         return _set(entry, 0, entry[0].moved(direction * travel))
 
-    over = lambda: expert.in_column(0, behind((), 0.0)[0])
+    over = lambda: expert.in_column(0, behind((), 0.0)[0], config.approach_height)
     return (
         Stage("approach", lambda entry: behind(entry, config.approach_height), skip=over),
         Stage("descend", lambda entry: behind(entry, 0.0), speed=config.fine_speed),
