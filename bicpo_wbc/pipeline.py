@@ -82,8 +82,10 @@ class Budget:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Budgets of the pipeline (the defaults are what the shipped BICPO-VLA bundles were built
-    with; the shipped Panda hosts were trained before the third round, docs/RESULTS.md).
+    """Budgets of the pipeline (the defaults are the rounds and budgets of the shipped Panda
+    bundles; the shipped BICPO-VLA imitation policy then trained 24000 steps more, in three
+    continuations at 3e-4, the last on rounds recorded again with the current expert, and the
+    shipped hosts were trained before the third round: docs/RESULTS.md).
 
     Attributes:
         demonstrations: scripted-expert episodes attempted (failed ones are dropped).
