@@ -119,7 +119,7 @@ class PipelineConfig:
 
     demonstrations: int = 720
     instructions_per_scene: int = 3
-    bicpo: Budget = Budget(steps=14000, warmup_steps=1500, lr=1e-3, warmup_lr=3e-4, history_dropout=0.3)
+    bicpo: Budget = Budget(steps=14000, warmup_steps=1500, lr=1e-3, warmup_lr=1e-4, history_dropout=0.3)
     host_steps: int = 3000
     host_lr: float = 1e-3
     batch_size: int = 64
