@@ -143,7 +143,8 @@ def test_an_expert_taking_over_above_its_goal_goes_on_down(panda_scene, panda_ma
         if not reached[-1]:
             heights.append(takeover.tcp(0)[2, 3])
 
-    rest = run_episode(panda_scene, task, lambda *_: takeover, panda_mapper, FixedDelay(4), 8, 20.0, rng, on_cycle=before)
+    factory = lambda *_: takeover
+    rest = run_episode(panda_scene, task, factory, panda_mapper, FixedDelay(4), 8, 20.0, rng, on_cycle=before)
     assert rest.success == (True,) and reached[-1]
     # it went on down: rising to the approach (8 cm) or carrying height (10 cm) first would show here
     assert len(heights) > 10 and max(heights) < start + 0.005

@@ -20,8 +20,9 @@ requirement that must keep holding while the stage runs (the object is still hel
 table). When a requirement fails or a gate waits longer than `ExpertConfig.gate_timeout`, the
 expert plans anew from the scene as it is (which arm, from where; stages for an object already
 in hand are skipped, and so is an approach or a carry when the arm is in the column above the
-grasp, push or placing pose already), at most `ExpertConfig.retries` times, then holds. A first request starts
-the plan the same way, so an expert that takes over from another source continues its descent.
+grasp, push or placing pose already), at most `ExpertConfig.retries` times, then holds. A first
+request starts the plan the same way, so an expert that takes over from another source
+continues its descent.
 
 Motion. Between goals the end effector follows a quintic (minimum-jerk) trajectory in the 6D
 error e = [p - p_goal; log(R R_goal^T)] (m, rad), from the state at the handoff (pose, and the
@@ -538,7 +539,8 @@ class Expert:
         channel = self.grippers[arm].channel
         span = 0.25 * (self.open[arm] - self.closed[arm])
         opening = not gripper or abs(self.scene.servo.measured_q()[channel] - pose.gripper) <= span
-        return above and float(np.linalg.norm(offset[:2])) <= config.column_radius and turn <= config.column_angle and opening
+        near = float(np.linalg.norm(offset[:2])) <= config.column_radius and turn <= config.column_angle
+        return above and near and opening
 
     def measured(self) -> Goal:
         """Every arm's measured end-effector pose and gripper opening, as a goal."""
@@ -693,8 +695,8 @@ def _place_stages(
     hand_yaw: Callable[[float], float] = _keep_yaw,
 ) -> list[Stage]:
     """Carry the held object above `where()` (its resting center (3,)), lower it, release, retreat
-(the carry skipped at a plan's start when the arm holds the object in the column above its
-placing pose already).
+    (the carry skipped at a plan's start when the arm holds the object in the column above its
+    placing pose already).
 
     `hand_yaw` maps the hand's yaw at the stage's entry to the yaw it places at (a function of
     things that stay put while the object is carried, so that recomputing it is stable)."""
