@@ -283,3 +283,37 @@ def test_the_warm_up_stage_restarts_its_schedule_at_its_own_learning_rate(datase
         return max(json.loads(line)["lr"] for line in lines if '"lr"' in line)
 
     assert peak("imitation") == pytest.approx(1e-3) and peak("warmup") == pytest.approx(2e-4)
+
+
+def test_continued_training_starts_from_the_bundle_and_keeps_its_normalization(dataset, tmp_path):
+    from bicpo_wbc.train.imitation import continue_training, train
+
+    size = ModelSize(16, 2, 1)
+    source = train("bicpo", "panda", dataset.root, tmp_path / "source", steps=2, warmup_steps=0, lr=1e-3,
+                   batch_size=4, size=size, progress=False)["imitation"]  # fmt: skip
+    scene = make_scene("panda")
+    other = load_dataset(write_dataset(tmp_path / "other", [moving_episode(scene, s, cycles=50) for s in (5, 6)],
+                                       robot="panda", fps=20.0))  # fmt: skip
+    before = load_bundle(source, robot="panda")
+    fresh_stats = Normalizer.from_dataset(other, before.layout.action_space, MAX_OBJECTS)
+    assert not np.allclose(fresh_stats.action_mean, before.normalizer.action_mean)
+
+    continued = {}
+    for stage in ("imitation", "warmup"):
+        path = continue_training(source, "panda", other.root, tmp_path / stage, stage=stage, steps=2, lr=1e-3,
+                                 batch_size=4, progress=False)  # fmt: skip
+        continued[stage] = load_bundle(path, robot="panda")
+        assert path.name == ("imitation" if stage == "imitation" else "final")
+        assert (path / "normalizer.json").read_text() == (source / "normalizer.json").read_text()
+    assert not continued["imitation"].handoff_active and continued["warmup"].handoff_active
+    # Two AdamW steps at 1e-3 move each weight by at most ~2e-3: the source's weights, trained on.
+    weights = continued["imitation"].policy.state_dict()
+    moved = {k: (weights[k] - w).abs().max().item() for k, w in before.policy.state_dict().items()}
+    assert max(moved.values()) < 5e-3 and max(moved.values()) > 1e-4
+
+    with pytest.raises(ValueError, match="stage 'dpo'"):
+        continue_training(source, "panda", other.root, tmp_path / "x", stage="dpo", steps=1, lr=1e-3)
+    host = train("flow-matching", "panda", dataset.root, tmp_path / "host", steps=1, batch_size=4, size=size,
+                 progress=False)["imitation"]  # fmt: skip
+    with pytest.raises(ValueError, match="'flow-matching' bundle"):
+        continue_training(host, "panda", other.root, tmp_path / "y", stage="imitation", steps=1, lr=1e-3)

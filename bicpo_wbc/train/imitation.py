@@ -2,6 +2,8 @@
 
     python -m bicpo_wbc.train.imitation --robot panda --data runs/panda/demos \\
         --policy bicpo --steps 3000 --out runs/panda/bicpo
+    python -m bicpo_wbc.train.imitation --robot panda --data runs/panda/corrected \\
+        --continue-from runs/panda/bicpo/imitation --steps 4000 --lr 3e-4 --out runs/panda/bicpo-more
 
 BICPO-VLA trains in two stages (the paper's "Training and Deployment"): imitation, L_struct plus
 the prior loss on pairs whose targets start at the handoff cycle r + k, with the handoff features
@@ -9,12 +11,15 @@ held at zero; then continuation warm-up, the same loss with the rolled handoff f
 k drawn from {3, 4, 5}. The imitation-only bundle is kept beside the final one ("without its
 continuation stage"). The hosts (flow matching, Legato) train once on request-aligned pairs; RTC
 is the flow-matching host with inference-time guidance and needs no training of its own.
+`continue_training` trains a BICPO-VLA bundle further, in either stage, on new episodes (a new
+round of corrections), with the bundle's own input normalization.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -157,44 +162,130 @@ def train(
         written["imitation"] = out / "imitation"
         stages = stages[1:]
     for name, view, handoff_active, stage_steps, stage_lr in stages:
-        config = TrainerConfig(
-            steps=stage_steps,
-            lr=stage_lr,
-            batch_size=batch_size,
-            seed=seed,
-            out_dir=str(out / f"trainer-{name}"),
-            log_every=max(1, stage_steps // 20),
-            val_every=max(1, stage_steps // 5),
-            checkpoint_every=stage_steps,
-            progress=progress,
-        )
-        Trainer(policy, view(train_pairs).sampler(history_dropout), view(val_pairs).batches(batch_size), config).fit()
         bundle_dir = out / ("imitation" if name == "imitation" and kind == "bicpo" else "final")
-        written[name] = save_bundle(
-            bundle_dir,
-            robot=robot_name,
-            kind=kind,
-            policy=policy,
-            tokenizer=tokenizer,
-            normalizer=normalizer,
-            layout=layout,
-            handoff_active=handoff_active,
-        )
+        fit = _StageFit(name, view, handoff_active, stage_steps, stage_lr)
+        written[name] = _fit_stage(policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, kind, tokenizer,
+                                   normalizer, layout, batch_size=batch_size, seed=seed, progress=progress,
+                                   history_dropout=history_dropout)  # fmt: skip
     return written
+
+
+@dataclasses.dataclass(frozen=True)
+class _StageFit:
+    """One training stage: its name, the view of the pairs it trains on, whether the bundle it
+    writes feeds the rolled handoff features, its optimizer steps and peak learning rate."""
+
+    name: str
+    view: Callable[[Pairs], Pairs]
+    handoff_active: bool
+    steps: int
+    lr: float
+
+
+def _fit_stage(
+    policy, train_pairs: Pairs, val_pairs: Pairs, fit: _StageFit, out: Path, bundle_dir: Path, robot_name: str,
+    kind: str, tokenizer: WordTokenizer, normalizer: Normalizer, layout: PairLayout, *, batch_size: int, seed: int,
+    progress: bool, history_dropout: float,
+) -> Path:  # fmt: skip
+    """Train `policy` for one stage (trainer state in `out/trainer-<name>`); returns the bundle
+    written to `bundle_dir`."""
+    config = TrainerConfig(
+        steps=fit.steps,
+        lr=fit.lr,
+        batch_size=batch_size,
+        seed=seed,
+        out_dir=str(out / f"trainer-{fit.name}"),
+        log_every=max(1, fit.steps // 20),
+        val_every=max(1, fit.steps // 5),
+        checkpoint_every=fit.steps,
+        progress=progress,
+    )
+    train_batches = fit.view(train_pairs).sampler(history_dropout)
+    Trainer(policy, train_batches, fit.view(val_pairs).batches(batch_size), config).fit()
+    return save_bundle(bundle_dir, robot=robot_name, kind=kind, policy=policy, tokenizer=tokenizer,
+                       normalizer=normalizer, layout=layout, handoff_active=fit.handoff_active)  # fmt: skip
+
+
+#: Stages a bundle can be continued in (`continue_training`).
+CONTINUED_STAGES = ("imitation", "warmup")
+
+
+def continue_training(
+    source: Path,
+    robot_name: str,
+    data: Path,
+    out: Path,
+    *,
+    stage: str,
+    steps: int,
+    lr: float,
+    seed: int = 0,
+    batch_size: int = 64,
+    progress: bool = True,
+    history_dropout: float = 0.0,
+) -> Path:
+    """Train the BICPO-VLA bundle at `source` further on the episodes in `data` (for instance
+    the demonstrations plus a new round of corrections); returns the bundle written to
+    `out/imitation` (stage "imitation": handoff features held at zero, as in imitation) or
+    `out/final` (stage "warmup": the continuation warm-up, handoff features active, which the
+    bundle then feeds). The learning rate follows a fresh cosine schedule peaking at `lr`.
+
+    The source's tokenizer, layout and normalizer are kept, its handoff statistics included, so
+    the continued policy reads its inputs exactly as the source did; `data`'s own statistics
+    are not fitted.
+
+    Raises:
+        ValueError: `stage` is not one of CONTINUED_STAGES, the source is not a BICPO-VLA
+            bundle, or `data` holds another robot's episodes.
+    """
+    if stage not in CONTINUED_STAGES:
+        raise ValueError(f"stage {stage!r}: expected one of {', '.join(CONTINUED_STAGES)}")
+    bundle = load_bundle(source, robot=robot_name)
+    if bundle.kind != "bicpo":
+        raise ValueError(f"{source}: a {bundle.kind!r} bundle; continue_training continues BICPO-VLA")
+    if bundle.normalizer.handoff_mean is None:
+        raise ValueError(f"{source}: its normalizer has no handoff statistics (a bundle of older code)")
+    torch.manual_seed(seed)
+    dataset = load_dataset(data)
+    if dataset.robot != robot_name:
+        raise ValueError(f"{data}: demonstrations of robot {dataset.robot!r}, not {robot_name!r}")
+    pairs = build_pairs(dataset, robots.load_robot(robot_name), bundle.tokenizer, bundle.normalizer, bundle.layout,
+                        n_objects=MAX_OBJECTS)  # fmt: skip
+    train_pairs, val_pairs = pairs.split(0.1, seed)
+    imitation = stage == "imitation"
+    fit = _StageFit(stage, _without_handoff if imitation else (lambda p: p), not imitation, steps, lr)
+    bundle_dir = out / ("imitation" if imitation else "final")
+    return _fit_stage(bundle.policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, "bicpo",
+                      bundle.tokenizer, bundle.normalizer, bundle.layout, batch_size=batch_size, seed=seed,
+                      progress=progress, history_dropout=history_dropout)  # fmt: skip
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description="Imitation and continuation warm-up from demonstrations.")
     parser.add_argument("--robot", required=True, choices=robots.available_robots())
     parser.add_argument("--data", required=True, type=Path, help="demonstration dataset folder")
-    parser.add_argument("--policy", required=True, choices=["bicpo", "flow-matching", "legato"])
+    parser.add_argument("--policy", choices=["bicpo", "flow-matching", "legato"],
+                        help="policy kind to train from scratch (or --continue-from)")
+    parser.add_argument("--continue-from", type=Path, metavar="BUNDLE",
+                        help="a BICPO-VLA bundle to train further on --data (one --stage)")
+    parser.add_argument("--stage", choices=CONTINUED_STAGES, default="imitation",
+                        help="the stage --continue-from trains (default imitation)")
     parser.add_argument("--steps", type=int, default=3000, help="optimizer steps per stage")
+    parser.add_argument("--lr", type=float, default=3e-4, help="peak learning rate")
+    parser.add_argument("--history-dropout", type=float, default=0.0)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", required=True, type=Path)
     args = parser.parse_args()
-    written = train(args.policy, args.robot, args.data, args.out, steps=args.steps, seed=args.seed,
-                    batch_size=args.batch_size)
+    if (args.policy is None) == (args.continue_from is None):
+        parser.error("give exactly one of --policy and --continue-from")
+    kwargs = {"steps": args.steps, "lr": args.lr, "seed": args.seed, "batch_size": args.batch_size,
+              "history_dropout": args.history_dropout}  # fmt: skip
+    if args.continue_from is not None:
+        written = {args.stage: continue_training(args.continue_from, args.robot, args.data, args.out,
+                                                 stage=args.stage, **kwargs)}  # fmt: skip
+    else:
+        written = train(args.policy, args.robot, args.data, args.out, **kwargs)
     for stage, path in written.items():
         print(f"{stage}: {path}")
 
