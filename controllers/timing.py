@@ -29,8 +29,10 @@ from robots.spec import RobotSpec
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
 _BOUND_SLACK = 1e-6
 #: Absolute slack on position limits (rad or m) for round-off: targets and trajectories within it
-#: of a limit count as inside.
-POSITION_SLACK = 1e-9
+#: of a limit count as inside. Ruckig's profiles for vanishing moves at a limit overshoot it by
+#: round-off of about 1e-9 (measured 1.03e-9 m at the Panda gripper's open limit), so the slack
+#: sits two orders above that and still far below any encoder's resolution.
+POSITION_SLACK = 1e-7
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controllers.errors import InvalidStateError, InvalidTargetError
-from controllers.timing import JointTiming, ServoState
+from controllers.timing import POSITION_SLACK, JointTiming, ServoState
 
 
 @pytest.fixture(scope="module")
@@ -107,3 +107,23 @@ def test_bad_states_are_rejected(timing, panda):
         timing.check_state(fast)
     with pytest.raises(InvalidStateError, match="state.q has shape"):
         timing.check_state(ServoState(q=state.q[:3], v=state.v, a=state.a, command=state.command))
+
+
+def test_a_gripper_resting_on_its_limit_is_planned_despite_ruckig_round_off(timing, panda):
+    """A servo state recorded in a correction episode: the gripper 1e-15 m below its open limit,
+    at -1e-12 m/s, commanded to the limit. Ruckig's profile for that vanishing move overshoots
+    the limit by 1.03e-9 m, round-off that POSITION_SLACK must absorb (it once raised
+    TrajectoryError and ended the recording)."""
+    q = np.array([-0.1075580958975701, 0.27406641640101403, -0.10863784143746988, -2.3075499533872454,
+                  0.05220793186820999, 2.578153798050985, 0.7915089972722953, 0.03999999999999906])  # fmt: skip
+    v = np.array([-0.04821016043111742, 0.2955083378253648, 0.013844155215097282, 0.12468081101252947,
+                  0.05605548861602648, 0.09510864699364292, -0.07478369920690454, -1.0510003528649046e-12])  # fmt: skip
+    a = np.zeros(8)
+    a[1] = -7.5
+    target = np.array([-0.10550633841217914, 0.2895631284491902, -0.10576107542606686, -2.3006778892668054,
+                       0.05332805481635672, 2.5853978934398074, 0.7929259959433349, 0.04])  # fmt: skip
+    spec = panda.spec
+    plan = timing.plan(ServoState(q=q, v=v, a=a, command=q), target)
+    q_ref, _, _ = timing.setpoints(plan)
+    assert np.all(q_ref >= spec.position_min - POSITION_SLACK) and np.all(q_ref <= spec.position_max + POSITION_SLACK)
+    assert POSITION_SLACK <= 1e-6  # round-off, far below any joint encoder's resolution
