@@ -24,15 +24,13 @@ from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError
 from controllers.extrema import trajectory_position_range
-from robots.spec import RobotSpec
+from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
 _BOUND_SLACK = 1e-6
-#: Absolute slack on position limits (rad or m) for round-off: targets and trajectories within it
-#: of a limit count as inside. Ruckig's profiles for vanishing moves at a limit overshoot it by
-#: round-off of about 1e-9 (measured 1.03e-9 m at the Panda gripper's open limit), so the slack
-#: sits two orders above that and still far below any encoder's resolution.
-POSITION_SLACK = 1e-7
+#: Slack on position limits (rad or m) that a trajectory must keep to be taken before the next,
+#: more cautious attempt is tried; the last attempt is taken within POSITION_SLACK.
+PREFERRED_SLACK = 1e-9
 
 
 @dataclass(frozen=True)
@@ -214,7 +212,8 @@ class JointTiming:
         checked against the limits: toward the target at its stream velocity, time-synchronized;
         if that leaves the limits, at rest; if that still does (a synchronized degree of freedom
         slowed down to the others' duration can wander past a target at a limit), at rest with
-        every degree of freedom time-optimal on its own."""
+        every degree of freedom time-optimal on its own. Each attempt must keep PREFERRED_SLACK;
+        the last is also taken within POSITION_SLACK (Ruckig's round-off at a limit)."""
         inp = self._input
         inp.target_position = target
         attempts = (
@@ -230,15 +229,17 @@ class JointTiming:
                 raise TrajectoryError(
                     f"Ruckig returned {result} for target {target.tolist()} from q {list(inp.current_position)}"
                 )
-            if self._within_limits(trajectory):
+            if self._within_limits(trajectory, PREFERRED_SLACK):
                 return
+        if self._within_limits(trajectory, POSITION_SLACK):  # at rest, unsynchronized: round-off only
+            return
         raise TrajectoryError(
             f"no trajectory to target {target.tolist()} from q {list(inp.current_position)}, "
             f"v {list(inp.current_velocity)} stays inside the position limits"
         )
 
-    def _within_limits(self, trajectory: Trajectory) -> bool:
-        """Whether the whole trajectory stays inside the position limits (with slack).
+    def _within_limits(self, trajectory: Trajectory, slack: float) -> bool:
+        """Whether the whole trajectory stays inside the position limits (with `slack`, rad or m).
 
         Over a trajectory of duration D from velocity v0, |a| <= a_max and |v| <= v_max give
         |v(t)| <= V = min(v_max, |v0| + a_max D), so every position lies within V D of the start.
@@ -252,7 +253,7 @@ class JointTiming:
         dofs = np.flatnonzero(near)
         low, high = trajectory_position_range(trajectory, dofs)
         return bool(
-            np.all(low >= self._q_min[dofs] - POSITION_SLACK) and np.all(high <= self._q_max[dofs] + POSITION_SLACK)
+            np.all(low >= self._q_min[dofs] - slack) and np.all(high <= self._q_max[dofs] + slack)
         )
 
     def setpoints(self, plan: CyclePlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from robots.errors import ConfigurationError, RobotSpecError
-from robots.spec import RobotSpec
+from robots.spec import POSITION_SLACK, RobotSpec
 
 
 def example_robot_data_dir() -> Path:
@@ -237,7 +237,7 @@ class Robot:
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """World poses of the end-effector frames, shape (n_ee, 4, 4), homogeneous, in m."""
-        q = self.check_configuration(q, tolerance=1e-9)
+        q = self.check_configuration(q, tolerance=POSITION_SLACK)
         pin.framesForwardKinematics(self.pin_model, self.pin_data, self.to_model_configuration(q))
         return np.stack([self.pin_data.oMf[f].homogeneous for f in self._ee_frame_ids])
 
@@ -248,7 +248,7 @@ class Robot:
 
     def fk_with_velocity(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`fk` and `fk_velocity` from one kinematics pass: (n_ee, 4, 4) and (n_ee, 6)."""
-        q = self.check_configuration(q, tolerance=1e-9)
+        q = self.check_configuration(q, tolerance=POSITION_SLACK)
         pin.forwardKinematics(self.pin_model, self.pin_data, self._selection @ q, self._selection @ v)
         pin.updateFramePlacements(self.pin_model, self.pin_data)
         frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -263,7 +263,7 @@ class Robot:
 
         Rows: linear then angular velocity, in the world-aligned frame at each end effector.
         """
-        q = self.check_configuration(q, tolerance=1e-9)
+        q = self.check_configuration(q, tolerance=POSITION_SLACK)
         pin.computeJointJacobians(self.pin_model, self.pin_data, self.to_model_configuration(q))
         pin.updateFramePlacements(self.pin_model, self.pin_data)
         frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
