@@ -64,6 +64,17 @@ class MethodResult:
         return float(np.mean([s[0] for s in self.success])) if self.success else 0.0
 
 
+def single_threaded() -> None:
+    """Run torch on one thread. Closed-loop episodes amplify floating-point differences, and the
+    order in which torch sums depends on its thread count (the main job's 10 Panda episodes:
+    BICPO-VLA 30% and 60% without continuation on one thread, 20% and 50% on two), so the
+    evaluations pin it and their numbers do not depend on the machine's core count. Batch-1
+    inference of these small policies runs as fast on one thread."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
     """95% Wilson score interval of a success rate."""
     if trials == 0:
@@ -396,6 +407,7 @@ def main() -> None:
     except ValueError:
         parser.error(f"--tables {args.tables!r}: expected comma-separated numbers from 1 to 5")
     bundles = args.bundles or packaged / args.robot
+    single_threaded()
     stamp = f"{datetime.date.today()}, {platform.machine()} CPU, {args.episodes} episodes per row"
     for number in tables:
         robot, folder = ("aloha", args.aloha_bundles) if number == 5 else (args.robot, bundles)

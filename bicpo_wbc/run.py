@@ -111,8 +111,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(robot: str, policy: str, delay: str, episodes: int, seed: int, out: Path, render: bool, train: bool) -> int:
-    from bicpo_wbc.evaluate import Method, as_json, evaluate_method, plot_handoffs, render_episode, table
+    from bicpo_wbc.evaluate import (
+        Method, as_json, evaluate_method, plot_handoffs, render_episode, single_threaded, table,
+    )  # fmt: skip
 
+    single_threaded()
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     if train:

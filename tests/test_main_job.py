@@ -77,7 +77,15 @@ def test_tables_and_sections(tmp_path):
 
 
 def test_the_main_job_runs_on_the_shipped_panda_policies(tmp_path, capsys):
-    assert main(["--robot", "panda", "--episodes", "1", "--out", str(tmp_path)]) == 0
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert main(["--robot", "panda", "--episodes", "1", "--out", str(tmp_path)]) == 0
+        assert torch.get_num_threads() == 1  # results must not depend on the machine's core count
+    finally:
+        torch.set_num_threads(threads)
     out = capsys.readouterr().out
     for row in ("BICPO-VLA", "BICPO-VLA without continuation stage", "flow matching, naive async"):
         assert f"| {row} | 3,4,5 | 1 |" in out
