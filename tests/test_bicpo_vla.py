@@ -133,6 +133,48 @@ def test_energy_of_a_sample_at_tau_one_with_its_noise_is_zero():
     assert (other > 1e-3).all()
 
 
+def test_one_sampling_step_is_the_papers_two_expert_evaluations():
+    model, batch = make_model(), make_batch(TINY, gen())
+    g = model.generator
+    with torch.no_grad():
+        cond = model.condition(batch)
+        eps_c, eps_d = torch.randn(2, 4, 4, 3, generator=gen(3))
+        c_hat = eps_c - g.scaffold_velocity(eps_c, torch.ones(4), cond)  # eq:coarse_stage
+        d_hat = eps_d - g.residual_velocity(c_hat, eps_d, torch.ones(4), cond)  # eq:detail_stage
+        c_one, d_one = g.generate(eps_c, eps_d, cond, 1)
+        c_three, _ = g.generate(eps_c, eps_d, cond, 3)
+    assert torch.equal(c_one, c_hat) and torch.equal(d_one, d_hat)
+    assert (c_three - c_one).abs().max() > 1e-4
+
+
+def test_sampling_steps_integrate_both_stages_along_the_flow_path(monkeypatch):
+    # With the exact velocities v* = eps - y (eq:flow_path) every Euler step count lands on the
+    # data, and the residual stage sees the scaffold's clean estimate at every step: C*.
+    model = make_model()
+    g = model.generator
+    scaffold, residual, eps_c, eps_d = torch.randn(4, 2, 4, 3, generator=gen(5))
+    seen = []
+    monkeypatch.setattr(g, "scaffold_velocity", lambda x, tau, cond: eps_c - scaffold)
+    monkeypatch.setattr(g, "residual_velocity", lambda c, x, tau, cond: seen.append((c, tau)) or eps_d - residual)
+    c, d = g.generate(eps_c, eps_d, None, 5)
+    torch.testing.assert_close(c, scaffold)
+    torch.testing.assert_close(d, residual)
+    assert [round(float(tau[0]), 6) for _, tau in seen] == [1.0, 0.8, 0.6, 0.4, 0.2]
+    for estimate, _ in seen:
+        torch.testing.assert_close(estimate, scaffold)
+
+
+def test_sampling_steps_come_from_the_config_and_must_be_positive():
+    with pytest.raises(BicpoConfigError, match="sampling_steps"):
+        dataclasses.replace(TINY, sampling_steps=0)
+    batch = make_batch(TINY, gen())
+    one, four = make_model(), make_model(dataclasses.replace(TINY, sampling_steps=4))
+    calls = []
+    four.generator.expert.register_forward_hook(lambda *args: calls.append(1))
+    assert not torch.equal(sample(one, batch), sample(four, batch))
+    assert len(calls) == 8  # two expert evaluations per step
+
+
 def test_W_g_is_the_only_zero_initialized_parameter_and_hides_the_handoff():
     model, batch = make_model(), make_batch(TINY, gen())
     zero = [n for n, p in model.named_parameters() if p.ndim >= 2 and not p.any()]

@@ -51,6 +51,11 @@ class BicpoConfig:
         tau_alpha: flow times are drawn tau ~ Beta(tau_alpha, 1), which for tau_alpha > 1 favors
             the noisy end (tau = 1) where inference evaluates the expert.
 
+    Inference:
+        sampling_steps: Euler steps from tau = 1 to 0, both stages stepped together (each step
+            two expert evaluations, `OrderedGenerator.generate`). 1 is the paper's inference:
+            two evaluations from noise at tau = 1 (eq:coarse_stage, eq:detail_stage).
+
     Ablations:
         use_haar: False generates in original coordinates: the scaffold stage makes the chunk's
             first H/2 steps and the residual stage its last H/2 (W_H = identity); same two expert
@@ -88,6 +93,7 @@ class BicpoConfig:
     lambda_prior: float = 1.0
     lambda_ground: float = 0.1
     tau_alpha: float = 1.5
+    sampling_steps: int = 1
     use_haar: bool = True
     use_handoff: bool = True
     instruction_entry: Literal["visual_query", "query_fusion", "memory_fusion"] = "visual_query"
@@ -112,7 +118,7 @@ class BicpoConfig:
             s = self.image_size
             raise BicpoConfigError(f"d_v={self.d_v}: flattened {s}x{s} RGB frames need d_v={3 * s**2}")
         positive = ("action_dim", "n_channels", "d_v", "d_p", "vocab_size", "history", "memory_slots", "visual_queries")
-        for name in (*positive, "mamba_layers", "expert_layers"):
+        for name in (*positive, "mamba_layers", "expert_layers", "sampling_steps"):
             if getattr(self, name) < 1:
                 raise BicpoConfigError(f"{name}={getattr(self, name)} must be >= 1")
         if self.tau_alpha <= 0 or self.lambda_prior < 0 or self.lambda_ground < 0:

@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from policies.bicpo_vla.expert import FlowExpert
+from policies.flow_matching import euler_sample
 
 
 @dataclass(frozen=True)
@@ -103,13 +104,23 @@ class OrderedGenerator(nn.Module):
         return self._expert(r_d, tau, cond)[..., self.action_dim :]  # eq:detail_stage: v^_D = M_D . F_theta
 
     def generate(
-        self, eps_c: torch.Tensor, eps_d: torch.Tensor, cond: BicpoCondition
+        self, eps_c: torch.Tensor, eps_d: torch.Tensor, cond: BicpoCondition, steps: int = 1
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Two expert evaluations from noise at tau = 1 -> (C^, D^), each (B, H/2, d_a)."""
-        one = eps_c.new_ones(eps_c.shape[0])
-        c_hat = eps_c - self.scaffold_velocity(eps_c, one, cond)  # eq:coarse_stage: C^ = eps_C - v^_C
-        d_hat = eps_d - self.residual_velocity(c_hat, eps_d, one, cond)  # eq:detail_stage: D^ = eps_D - v^_D
-        return c_hat, d_hat
+        """(C^, D^), each (B, H/2, d_a), from noise (eps_C, eps_D) at tau = 1 in `steps` Euler steps
+        x <- x - (1/steps) v of both stages together. At each tau the residual stage is conditioned
+        on the scaffold stage's clean estimate C^ = x^C - tau v^_C, as in training (L_struct), and
+        the last step lands the scaffold on its last estimate. steps = 1 is the paper's two expert
+        evaluations: C^ = eps_C - v^_C, then D^ = eps_D - v^_D given C^."""
+        width = self.action_dim
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            x_c, x_d = x[..., :width], x[..., width:]
+            v_c = self.scaffold_velocity(x_c, tau, cond)  # eq:coarse_stage
+            c_hat = x_c - tau[:, None, None] * v_c
+            return torch.cat([v_c, self.residual_velocity(c_hat, x_d, tau, cond)], -1)  # eq:detail_stage
+
+        x = euler_sample(velocity, torch.cat([eps_c, eps_d], -1), steps)  # eq:flow_path, tau = 1 -> 0
+        return x[..., :width], x[..., width:]
 
     def flow_terms(
         self,

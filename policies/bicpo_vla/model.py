@@ -181,13 +181,15 @@ class BicpoVLA(ChunkPolicy):
     def sample(
         self, condition: BicpoCondition, *, noise: torch.Tensor | None = None, generator: torch.Generator | None = None
     ) -> torch.Tensor:
-        """Chunks (B, H, d_a): scaffold, then residual, from noise at tau = 1; A = W_H^T [C^; D^]."""
+        """Chunks (B, H, d_a): scaffold, then residual, from noise at tau = 1 in
+        config.sampling_steps Euler steps (1: the paper's two expert evaluations);
+        A = W_H^T [C^; D^]."""
         shape = self._chunk_shape(condition)
         if noise is None:
             noise = torch.randn(shape, generator=generator, device=condition.prior.device, dtype=condition.prior.dtype)
         self._check_chunk("noise", noise, shape)
         eps_c, eps_d = self.transform(noise)
-        c_hat, d_hat = self.generator.generate(eps_c, eps_d, condition)
+        c_hat, d_hat = self.generator.generate(eps_c, eps_d, condition, self.config.sampling_steps)
         return self.transform.inverse(c_hat, d_hat)  # eq:detail_stage: A^ = W_H^T [C^, D^]
 
     def energy(
