@@ -12,11 +12,14 @@ scales, eq:preference_cost).
 runs all five tables on the shipped bundles (1 handoff quality, 2 delay robustness, 3 chains,
 4 ablations on the Panda suite; 5 handoff quality on the ALOHA suite) and writes each to
 docs/RESULTS.md between its own markers, so the file's other sections stay, with the plots next
-to it. `--robot`, `--bundles`, `--aloha-bundles`, `--episodes` and `--tables 1,4` select.
+to it. `--robot`, `--bundles`, `--aloha-bundles`, `--episodes` and `--tables 1,4` select;
+`--sampling-steps 1` runs every BICPO-VLA bundle with the paper's two expert evaluations instead
+of the Euler steps its config names.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -39,16 +42,20 @@ POLICY_SECONDS = {"panda": 20.0, "aloha": 25.0}
 
 @dataclass(frozen=True)
 class Method:
-    """A row of a table: a bundle folder and how its chunks are merged at the handoff."""
+    """A row of a table: a bundle folder and how its chunks are merged at the handoff.
+    `sampling_steps`, when given, replaces a BICPO-VLA bundle's BicpoConfig.sampling_steps (1:
+    the paper's two expert evaluations); other kinds ignore it."""
 
     name: str
     bundle: Path
     merge: str = "replace"
+    sampling_steps: int | None = None
 
 
 @dataclass
 class MethodResult:
-    """Per-episode outcomes of one method under one delay setting."""
+    """Per-episode outcomes of one method under one delay setting; `policy_errors` holds what
+    each request that raised in the policy said (the executor skipped those requests)."""
 
     name: str
     delay: str
@@ -57,6 +64,7 @@ class MethodResult:
     jump: list[float] = field(default_factory=list)
     trend: list[float] = field(default_factory=list)
     results: list[EpisodeResult] = field(default_factory=list)
+    policy_errors: list[str] = field(default_factory=list)
 
     @property
     def success_rate(self) -> float:
@@ -118,6 +126,8 @@ def evaluate_method(
 ) -> MethodResult:
     """Run `method` on the fixed episode set (seed, 0..episodes-1)."""
     bundle = load_bundle(method.bundle, robot=robot)
+    if method.sampling_steps is not None and bundle.kind == "bicpo":
+        bundle.policy.config = dataclasses.replace(bundle.policy.config, sampling_steps=method.sampling_steps)
     if method.merge not in MERGES:
         raise ValueError(f"unknown merge {method.merge!r}; known: {sorted(MERGES)}")
     merge = MERGES[method.merge]()
@@ -145,6 +155,7 @@ def evaluate_method(
         result.jump.append(episode.jump)
         result.trend.append(episode.trend)
         result.results.append(episode)
+        result.policy_errors += [e.detail for e in episode.log.events if e.kind == "source_error"]
     return result
 
 
@@ -166,7 +177,7 @@ def table(results: list[MethodResult], *, chains: bool = False) -> str:
             (jump, jh), (trend, th) = mean_interval(r.jump), mean_interval(r.trend)
             lines.append(f"| {r.name} | {r.delay} | " + " | ".join(rates) + f" | {mean:.2f} ± {half:.2f} | "
                          f"{jump:.2e} ± {jh:.1e} | {trend:.2e} ± {th:.1e} |")  # fmt: skip
-        return "\n".join(lines)
+        return "\n".join(lines + _error_notes(results))
     lines = ["| method | k | episodes | SR (95% CI) | J_jump (rad²) | J_trend (rad²) |", "|---|---|---|---|---|---|"]
     for r in results:
         n = len(r.success)
@@ -178,7 +189,18 @@ def table(results: list[MethodResult], *, chains: bool = False) -> str:
             f"| {r.name} | {r.delay} | {n} | {wins / max(n, 1):.0%} ({low:.0%}-{high:.0%}) | "
             f"{jump:.2e} ± {jh:.1e} | {trend:.2e} ± {th:.1e} |"
         )
-    return "\n".join(lines)
+    return "\n".join(lines + _error_notes(results))
+
+
+def _error_notes(results: list[MethodResult]) -> list[str]:
+    """Lines under a table for the rows whose policy raised: their numbers measure a failure."""
+    notes = [
+        f"{r.name} (k = {r.delay}): {len(r.policy_errors)} requests raised in the policy and were skipped "
+        f"(first: {r.policy_errors[0]})"
+        for r in results
+        if r.policy_errors
+    ]
+    return ["", *notes] if notes else []
 
 
 def as_json(results: list[MethodResult]) -> list[dict]:
@@ -329,20 +351,23 @@ TABLE_TITLES = {
 }
 
 
-def _methods(bundles: Path, rows) -> tuple[list[Method], list[str]]:
+def _methods(bundles: Path, rows, sampling_steps: int | None) -> tuple[list[Method], list[str]]:
     present, missing = [], []
     for row in rows:
         name, folder, merge = row if len(row) == 3 else (*row, "replace")
         if (bundles / folder / "bundle.json").is_file():
-            present.append(Method(name, bundles / folder, merge))
+            present.append(Method(name, bundles / folder, merge, sampling_steps))
         else:
             missing.append(f"{name} ({folder})")
     return present, missing
 
 
-def run_table(number: int, robot: str, bundles: Path, *, episodes: int, seed: int, figures: Path) -> str:
+def run_table(
+    number: int, robot: str, bundles: Path, *, episodes: int, seed: int, figures: Path, sampling_steps: int | None = None
+) -> str:
     """The Markdown of one table (see TABLE_TITLES; table 5 is table 1 on the robot given, the
-    ALOHA suite from `main`), under its heading and with the command that reproduces it."""
+    ALOHA suite from `main`), under its heading and with the command that reproduces it.
+    `sampling_steps` overrides the BICPO-VLA bundles' own (`Method`)."""
     if number not in TABLE_TITLES:
         raise ValueError(f"table {number}: known tables are {sorted(TABLE_TITLES)}")
     bundle_flag = "--aloha-bundles" if number == 5 else "--bundles"
@@ -350,10 +375,12 @@ def run_table(number: int, robot: str, bundles: Path, *, episodes: int, seed: in
     command = f"python -m bicpo_wbc.evaluate --tables {number} {bundle_flag} {shown} --episodes {episodes} --seed {seed}"
     if number != 5:
         command += f" --robot {robot}"
+    if sampling_steps is not None:
+        command += f" --sampling-steps {sampling_steps}"
     parts = [f"### Table {number}. {TABLE_TITLES[number]}", f"Command: `{command}`"]
     run = functools.partial(evaluate_method, robot=robot, episodes=episodes, seed=seed)
     if number in (1, 5):
-        methods, missing = _methods(bundles, HANDOFF_ROWS)
+        methods, missing = _methods(bundles, HANDOFF_ROWS, sampling_steps)
         results = [run(m, delay="random") for m in methods]
         figure = plot_handoffs(results, figures / f"{robot}_handoffs.png", pairs=TRACE_PAIRS)
         parts.append(table(results))
@@ -361,10 +388,10 @@ def run_table(number: int, robot: str, bundles: Path, *, episodes: int, seed: in
             parts.append("Not built for this run: " + "; ".join(missing) + ".")
         parts.append(f"![handoff traces and cost distributions]({figure.name})")
     elif number == 2:
-        methods, _ = _methods(bundles, DELAY_ROWS)
+        methods, _ = _methods(bundles, DELAY_ROWS, sampling_steps)
         parts.append(table([run(m, delay=d) for m in methods for d in ("3", "4", "5", "random")]))
     else:
-        methods, missing = _methods(bundles, DELAY_ROWS if number == 3 else ABLATION_ROWS)
+        methods, missing = _methods(bundles, DELAY_ROWS if number == 3 else ABLATION_ROWS, sampling_steps)
         parts.append(table([run(m, delay="random", chain_length=5) for m in methods], chains=True))
         if missing:
             parts.append("Not built for this run: " + "; ".join(missing) + ".")
@@ -399,7 +426,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tables", default="1,2,3,4,5", help="comma-separated table numbers, 1 to 5")
     parser.add_argument("--results", type=Path, default=Path("docs/RESULTS.md"))
+    parser.add_argument(
+        "--sampling-steps", type=int, default=None,
+        help="Euler steps of every BICPO-VLA bundle instead of its own (1: the paper's two expert evaluations)",
+    )  # fmt: skip
     args = parser.parse_args()
+    if args.sampling_steps is not None and args.sampling_steps < 1:
+        parser.error(f"--sampling-steps {args.sampling_steps}: expected at least 1")
     try:
         tables = [int(t) for t in args.tables.split(",")]
         if not set(tables) <= set(TABLE_TITLES):
@@ -411,7 +444,10 @@ def main() -> None:
     stamp = f"{datetime.date.today()}, {platform.machine()} CPU, {args.episodes} episodes per row"
     for number in tables:
         robot, folder = ("aloha", args.aloha_bundles) if number == 5 else (args.robot, bundles)
-        markdown = run_table(number, robot, folder, episodes=args.episodes, seed=args.seed, figures=args.results.parent)
+        markdown = run_table(
+            number, robot, folder, episodes=args.episodes, seed=args.seed, figures=args.results.parent,
+            sampling_steps=args.sampling_steps,
+        )  # fmt: skip
         write_section(args.results, f"{robot}:table{number}", f"{markdown}\n\n{stamp}")
         print(markdown, flush=True)
 

@@ -68,12 +68,36 @@ def test_tables_and_sections(tmp_path):
     assert "| m | random | 2 | 50% (9%-91%) | 2.00e-03" in text
     chains = table([r], chains=True)
     assert "| m | random | 50% | 0% | 0% | 0% | 0% | 0.50" in chains
+    assert "raised" not in text
+    r.policy_errors = ["TypeError: bad call", "TypeError: bad call"]
+    assert table([r]).endswith("\n\nm (k = random): 2 requests raised in the policy and were skipped (first: TypeError: bad call)")
+    assert table([r], chains=True).count("2 requests raised") == 1
     path = tmp_path / "RESULTS.md"
     path.write_text("# Results\n\nhand-written\n")
     write_section(path, "panda:1", "first")
     write_section(path, "panda:1", "second")
     content = path.read_text()
     assert "hand-written" in content and "second" in content and "first" not in content
+
+
+@pytest.mark.parametrize(("folder", "override", "expected"), [("bicpo", None, 2), ("bicpo", 1, 1), ("rtc", 1, None)])
+def test_a_methods_sampling_steps_replace_the_bicpo_bundles_own(monkeypatch, folder, override, expected):
+    from types import SimpleNamespace
+
+    import bicpo_wbc.evaluate as evaluate
+    from bicpo_wbc.run import shipped_bundles
+
+    seen = []
+
+    def fake_episode(scene, task, factory, *args, **kwargs):
+        config = factory(scene, task, None).policy.config
+        seen.append(getattr(config, "sampling_steps", None))
+        return SimpleNamespace(success=(True,), depth=1, jump=0.0, trend=0.0, log=SimpleNamespace(events=[]))
+
+    monkeypatch.setattr(evaluate, "run_episode", fake_episode)
+    method = evaluate.Method(folder, shipped_bundles("panda") / folder, sampling_steps=override)
+    evaluate.evaluate_method(method, "panda", episodes=2, progress=False)
+    assert seen == [expected, expected]
 
 
 def test_the_main_job_runs_on_the_shipped_panda_policies(tmp_path, capsys):
