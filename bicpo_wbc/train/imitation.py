@@ -37,6 +37,13 @@ from policies.legato import LegatoConfig, LegatoPolicy
 from policies.trainer import Trainer, TrainerConfig
 
 
+#: Euler steps at inference of the BICPO-VLA policies trained here (BicpoConfig.sampling_steps).
+#: The paper's single step (two expert evaluations) left the shipped Panda policies 7-11 of 60
+#: successes short of two steps (docs/RESULTS.md, "Two Euler steps"); more than two steps did not
+#: add more.
+SAMPLING_STEPS = 2
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelSize:
     """Network sizes for CPU training (the defaults train in minutes on two cores)."""
@@ -80,6 +87,7 @@ def make_policy(
             vocab_size=tokenizer.vocab_size,
             history=layout.history,
             expert_layers=size.layers,
+            sampling_steps=SAMPLING_STEPS,
         )
         try:
             config = dataclasses.replace(config, **(variant or {}))
