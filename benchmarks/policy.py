@@ -4,7 +4,8 @@
 
 With --bundles (a folder of trained bundles, e.g. bicpo_wbc/checkpoints/panda) the shipped
 networks are timed; without it, freshly initialized ones of the same sizes. Latency covers
-`condition` and `sample` for one request: BICPO-VLA two expert evaluations, flow matching 10
+`condition` and `sample` for one request: BICPO-VLA in its config's Euler steps (two expert
+evaluations each; the row "bicpo, 1 step" is the paper's two evaluations), flow matching 10
 Euler steps, RTC 10 steps each with a vector-Jacobian product through the network, Legato 10
 steps. Ratios are to BICPO-VLA. Training: samples per second of one optimizer step, batch 64.
 """
@@ -12,6 +13,8 @@ steps. Ratios are to BICPO-VLA. Training: samples per second of one optimizer st
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import platform
 from pathlib import Path
 
@@ -62,6 +65,8 @@ def main() -> None:
         else:  # the pipeline's layout
             layouts[kind] = PairLayout(alignment="handoff" if kind == "bicpo" else "request", proprio="position")
             policies[kind] = make_policy(kind, robot, layouts[kind], tokenizer, ModelSize())
+    policies["bicpo, 1 step"] = copy.deepcopy(policies["bicpo"])  # the paper's two expert evaluations
+    policies["bicpo, 1 step"].config = dataclasses.replace(policies["bicpo"].config, sampling_steps=1)
     policies["rtc"] = RTCSampler(policies["flow-matching"], RTCConfig(execution_horizon=8))
     d_a = policies["bicpo"].config.action_dim
     layout = layouts["bicpo"]  # every policy reads the same inputs; only their alignment differs
@@ -69,7 +74,7 @@ def main() -> None:
     print(f"machine: {platform.machine()}, torch {torch.__version__}, threads {torch.get_num_threads()}")
     print(f"{'policy':14s} {'latency':>9s} {'vs BICPO':>9s} {'train samples/s':>16s}")
     base = None
-    for kind in ("bicpo", "flow-matching", "rtc", "legato"):
+    for kind in ("bicpo", "bicpo, 1 step", "flow-matching", "rtc", "legato"):
         policy = policies[kind].eval()
 
         def infer():
@@ -79,7 +84,7 @@ def main() -> None:
         latency = median_seconds(infer, args.repeats)
         base = base or latency
         train_rate = "-"
-        if kind != "rtc":
+        if kind not in ("rtc", "bicpo, 1 step"):
             trainee = policies[kind].train()
             optimizer = torch.optim.AdamW(trainee.parameters(), lr=1e-4)
             batch = _batch(robot, layout, tokenizer, 64, d_a, generator)
