@@ -264,9 +264,9 @@ def preference_stage(
     replay = build_pairs(load_dataset(data), robots.load_robot(robot), bundle.tokenizer, bundle.normalizer,
                          bundle.layout, n_objects=MAX_OBJECTS)  # fmt: skip
     energy = float(np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy])))
-    # BICPO-VLA generates with one expert evaluation per stage at tau = 1, the hosts integrate
-    # the whole path: each is preferred where its sampler reads the velocity (DPOConfig.tau_range).
-    tau_range = (1.0, 1.0) if bundle.kind == "bicpo" else (0.0, 1.0)
+    # BICPO-VLA reads the velocity at tau = 1, 1 - 1/n, ..., 1/n (n = its sampling steps), the
+    # hosts integrate the whole path: each is preferred where its sampler reads it (DPOConfig.tau_range).
+    tau_range = (1.0 / bundle.policy.config.sampling_steps, 1.0) if bundle.kind == "bicpo" else (0.0, 1.0)
     beta = config.dpo_beta_scale / max(energy, 1e-3)
     dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=beta, tau_range=tau_range, progress=False)
     save_derived(dpo_out, bundle, train_dpo(bundle.policy, pairs, requests, replay, dpo))
