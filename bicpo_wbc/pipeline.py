@@ -264,9 +264,10 @@ def preference_stage(
     replay = build_pairs(load_dataset(data), robots.load_robot(robot), bundle.tokenizer, bundle.normalizer,
                          bundle.layout, n_objects=MAX_OBJECTS)  # fmt: skip
     energy = float(np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy])))
-    # BICPO-VLA reads the velocity at tau = 1, 1 - 1/n, ..., 1/n (n = its sampling steps), the
-    # hosts integrate the whole path: each is preferred where its sampler reads it (DPOConfig.tau_range).
-    tau_range = (1.0 / bundle.policy.config.sampling_steps, 1.0) if bundle.kind == "bicpo" else (0.0, 1.0)
+    # The hosts integrate the whole path; BICPO-VLA is preferred at tau = 1, where its first step
+    # reads the expert (DPOConfig.tau_range). In two sampling steps it also reads it at 1/2, but
+    # preferring over (1/2, 1) cost 10 of 60 successes against (1, 1) on the same pairs (docs/RESULTS.md).
+    tau_range = (1.0, 1.0) if bundle.kind == "bicpo" else (0.0, 1.0)
     beta = config.dpo_beta_scale / max(energy, 1e-3)
     dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=beta, tau_range=tau_range, progress=False)
     save_derived(dpo_out, bundle, train_dpo(bundle.policy, pairs, requests, replay, dpo))

@@ -95,9 +95,9 @@ def test_the_preference_stage_sets_beta_from_its_pairs_mean_energy(demos, tmp_pa
     pairs = PreferencePairs.load(tmp_path / "work" / "pairs")
     energy = np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy]))
     assert len(seen) == 1 and seen[0].beta == pytest.approx(2.5 / energy, rel=1e-9)
-    # BICPO-VLA in its two sampling steps reads the velocity at tau = 1 and 1/2
+    # BICPO-VLA is preferred at tau = 1 also in its two sampling steps (tau = 1 and 1/2)
     assert load_bundle(reference, robot="panda").policy.config.sampling_steps == 2
-    assert seen[0].tau_range == (0.5, 1.0)
+    assert seen[0].tau_range == (1.0, 1.0)
 
 
 def test_a_derived_bundle_keeps_everything_but_the_weights(tmp_path):

@@ -83,9 +83,10 @@ class DPOConfig:
         energy_draws: D, (tau, noise) draws averaged in every energy.
         tau_range: the flow times of the draws, tau ~ U(tau_range). The default (0, 1) is the
             expectation of eq:stage_energy over the whole path, right for a policy that samples
-            along it (the hosts' Euler steps). BICPO-VLA in n sampling steps reads its expert
-            at tau = 1, 1 - 1/n, ..., 1/n, so only the energy there reaches its chunks: the
-            pipeline prefers over (1/n, 1); (1, 1) for the paper's one step (eq:coarse_stage).
+            along it (the hosts' Euler steps). BICPO-VLA's first sampling step reads its expert
+            at tau = 1 (eq:coarse_stage; the paper's only one): the pipeline prefers there,
+            (1, 1), also for its two steps, which read it at 1/2 too (measured better than
+            (1/2, 1): docs/RESULTS.md).
         grad_clip: max global gradient norm, or None.
         progress: show a tqdm bar.
     """
