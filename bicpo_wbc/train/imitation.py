@@ -38,7 +38,7 @@ from policies.trainer import Trainer, TrainerConfig
 
 
 #: Euler steps at inference of the BICPO-VLA policies trained here (BicpoConfig.sampling_steps).
-#: The paper's single step (two expert evaluations) left the shipped Panda policies 7-11 of 60
+#: The paper's single step (two expert evaluations) left the shipped Panda policies 6-11 of 60
 #: successes short of two steps (docs/RESULTS.md, "Two Euler steps"); more than two steps did not
 #: add more.
 SAMPLING_STEPS = 2
