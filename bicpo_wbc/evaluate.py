@@ -14,14 +14,24 @@ runs all five tables on the shipped bundles (1 handoff quality, 2 delay robustne
 docs/RESULTS.md between its own markers, so the file's other sections stay, with the plots next
 to it. `--robot`, `--bundles`, `--aloha-bundles`, `--episodes` and `--tables 1,4` select;
 `--sampling-steps 1` runs every BICPO-VLA bundle with the paper's two expert evaluations instead
-of the Euler steps its config names.
+of the Euler steps its config names; `--workers 2` runs the episodes in two processes.
+
+Parallel episodes: with `workers` > 1 every episode of every row is one job for a pool of
+spawned processes, each with torch on one thread; a job is a picklable `_EpisodeJob` and its
+result depends on nothing but the job (the scene is reset from the episode's seed, the policy
+source and the delay schedule get generators of their own), so the results, put back in episode
+order, are those of `workers=1`, number for number.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
+import multiprocessing
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +48,10 @@ from controllers.ik import ChunkIK
 
 #: Simulated time a policy gets per instruction, s.
 POLICY_SECONDS = {"panda": 20.0, "aloha": 25.0}
+
+
+class EvaluationError(ValueError):
+    """A bad evaluation argument: an unknown merge or table, a worker count below 1."""
 
 
 @dataclass(frozen=True)
@@ -83,6 +97,19 @@ def single_threaded() -> None:
     torch.set_num_threads(1)
 
 
+@contextlib.contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """torch on one thread inside the block (as in the worker processes), restored after it."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
     """95% Wilson score interval of a success rate."""
     if trials == 0:
@@ -114,6 +141,29 @@ def delay_schedule(delay: str, rng: np.random.Generator) -> DelaySchedule:
     return FixedDelay(values[0]) if len(values) == 1 else RandomDelay(values, rng)
 
 
+@dataclass(frozen=True)
+class Setting:
+    """What one row of a table evaluates: a method under a delay setting ("4", "3,4,5",
+    "random" or "wallclock", `delay_schedule`) on single instructions (chain_length 1) or on
+    chains of `chain_length` instructions."""
+
+    method: Method
+    delay: str = "random"
+    chain_length: int = 1
+
+
+@dataclass(frozen=True)
+class _EpisodeJob:
+    """Episode `index` of a setting's fixed episode set (seed, 0..episodes-1): everything a
+    worker process needs to run it, picklable."""
+
+    setting: Setting
+    robot: str
+    seed: int
+    index: int
+    max_seconds: float
+
+
 def evaluate_method(
     method: Method,
     robot: str,
@@ -123,40 +173,113 @@ def evaluate_method(
     chain_length: int = 1,
     seed: int = 0,
     progress: bool = True,
+    workers: int = 1,
 ) -> MethodResult:
-    """Run `method` on the fixed episode set (seed, 0..episodes-1)."""
+    """Run `method` on the fixed episode set (seed, 0..episodes-1); `evaluate_settings` with
+    one setting."""
+    setting = Setting(method, delay, chain_length)
+    return evaluate_settings([setting], robot, episodes=episodes, seed=seed, progress=progress, workers=workers)[0]
+
+
+def evaluate_settings(
+    settings: Sequence[Setting],
+    robot: str,
+    *,
+    episodes: int,
+    seed: int = 0,
+    progress: bool = True,
+    workers: int = 1,
+    max_seconds: float | None = None,
+) -> list[MethodResult]:
+    """Run every setting on the same fixed episode set (seed, 0..episodes-1), one result per
+    setting in the order given.
+
+    Args:
+        settings: the rows.
+        robot: the suite ("panda" or "aloha").
+        episodes: episodes per setting.
+        seed: seed of the episode set.
+        progress: show a progress bar over all episodes.
+        workers: 1 runs the episodes one after another in this process (torch on one thread
+            meanwhile); more runs them in that many spawned processes (torch on one thread
+            each), with the same results.
+        max_seconds: simulated time each instruction gets, s (default POLICY_SECONDS[robot]).
+
+    Raises:
+        EvaluationError: workers < 1 or a setting's merge is unknown.
+        BundleError: a setting's bundle is missing, corrupt or made for another robot (raised
+            before any episode runs).
+    """
+    if workers < 1:
+        raise EvaluationError(f"workers = {workers}: expected at least 1")
+    for setting in settings:
+        if setting.method.merge not in MERGES:
+            raise EvaluationError(f"unknown merge {setting.method.merge!r}; known: {sorted(MERGES)}")
+    for bundle in dict.fromkeys(setting.method.bundle for setting in settings):
+        load_bundle(bundle, robot=robot)
+    seconds = POLICY_SECONDS[robot] if max_seconds is None else max_seconds
+    jobs = [_EpisodeJob(setting, robot, seed, i, seconds) for setting in settings for i in range(episodes)]
+    bar = functools.partial(tqdm, total=len(jobs), desc=f"{robot} episodes", disable=not progress, leave=False)
+    if workers == 1 or len(jobs) <= 1:
+        with _one_torch_thread():
+            try:
+                outcomes = [_run_job(job) for job in bar(jobs)]
+            finally:
+                _workbench.cache_clear()
+    else:
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context, initializer=single_threaded) as pool:
+            outcomes = list(bar(pool.map(_run_job, jobs)))
+    results = []
+    for j, setting in enumerate(settings):
+        result = MethodResult(setting.method.name, setting.delay)
+        for episode in outcomes[j * episodes : (j + 1) * episodes]:
+            result.success.append(list(episode.success))
+            result.depth.append(episode.depth)
+            result.jump.append(episode.jump)
+            result.trend.append(episode.trend)
+            result.results.append(episode)
+            result.policy_errors += [e.detail for e in episode.log.events if e.kind == "source_error"]
+        results.append(result)
+    return results
+
+
+@functools.lru_cache(maxsize=4)
+def _workbench(method: Method, robot: str, stamp: tuple[int, int]):
+    """(bundle, merge, scene, mapper) of a method, built once per process and bundle version
+    (`stamp`: the mtime in ns and size of its bundle.json)."""
     bundle = load_bundle(method.bundle, robot=robot)
     if method.sampling_steps is not None and bundle.kind == "bicpo":
         bundle.policy.config = dataclasses.replace(bundle.policy.config, sampling_steps=method.sampling_steps)
-    if method.merge not in MERGES:
-        raise ValueError(f"unknown merge {method.merge!r}; known: {sorted(MERGES)}")
-    merge = MERGES[method.merge]()
     scene = make_scene(robot)
-    mapper = ChunkIK(scene.robot, policy_ik_config(robot)).mapper(bundle.layout.action_space, accept_infeasible=True)
-    result = MethodResult(method.name, delay)
-    for i in tqdm(range(episodes), desc=f"{method.name} k={delay}", disable=not progress, leave=False):
-        rng = np.random.default_rng([seed, i])
-        scene.reset(rng)
-        tasks = sample_task(scene, rng) if chain_length == 1 else sample_chain(scene, rng, chain_length)
-        episode = run_episode(
-            scene,
-            tasks,
-            _factory(bundle, seed, i),
-            mapper,
-            delay_schedule(delay, np.random.default_rng([seed, i, 1])),
-            bundle.layout.stride,
-            POLICY_SECONDS[robot],
-            rng,
-            merge=merge,
-            wallclock=delay == "wallclock",
-        )
-        result.success.append(list(episode.success))
-        result.depth.append(episode.depth)
-        result.jump.append(episode.jump)
-        result.trend.append(episode.trend)
-        result.results.append(episode)
-        result.policy_errors += [e.detail for e in episode.log.events if e.kind == "source_error"]
-    return result
+    mapper = ChunkIK(scene.robot, policy_ik_config(robot)).mapper(
+        bundle.layout.action_space, accept_infeasible=True
+    )
+    return bundle, MERGES[method.merge](), scene, mapper
+
+
+def _run_job(job: _EpisodeJob) -> EpisodeResult:
+    """One episode; its result is a function of `job` alone (module-level, so that worker
+    processes can run it)."""
+    setting, seed, i = job.setting, job.seed, job.index
+    info = (setting.method.bundle / "bundle.json").stat()
+    bundle, merge, scene, mapper = _workbench(setting.method, job.robot, (info.st_mtime_ns, info.st_size))
+    rng = np.random.default_rng([seed, i])
+    scene.reset(rng)
+    chain = setting.chain_length
+    tasks = sample_task(scene, rng) if chain == 1 else sample_chain(scene, rng, chain)
+    return run_episode(
+        scene,
+        tasks,
+        _factory(bundle, seed, i),
+        mapper,
+        delay_schedule(setting.delay, np.random.default_rng([seed, i, 1])),
+        bundle.layout.stride,
+        job.max_seconds,
+        rng,
+        merge=merge,
+        wallclock=setting.delay == "wallclock",
+    )
 
 
 def _factory(bundle: Bundle, seed: int, episode: int):
@@ -284,7 +407,9 @@ def render_episode(method: Method, robot: str, *, delay: str, seed: int, path: P
 
     bundle = load_bundle(method.bundle, robot=robot)
     scene = make_scene(robot)
-    mapper = ChunkIK(scene.robot, policy_ik_config(robot)).mapper(bundle.layout.action_space, accept_infeasible=True)
+    mapper = ChunkIK(scene.robot, policy_ik_config(robot)).mapper(
+        bundle.layout.action_space, accept_infeasible=True
+    )
     rng = np.random.default_rng([seed, 0])
     scene.reset(rng)
     task = sample_task(scene, rng)
@@ -363,13 +488,22 @@ def _methods(bundles: Path, rows, sampling_steps: int | None) -> tuple[list[Meth
 
 
 def run_table(
-    number: int, robot: str, bundles: Path, *, episodes: int, seed: int, figures: Path, sampling_steps: int | None = None
+    number: int,
+    robot: str,
+    bundles: Path,
+    *,
+    episodes: int,
+    seed: int,
+    figures: Path,
+    sampling_steps: int | None = None,
+    workers: int = 1,
 ) -> str:
     """The Markdown of one table (see TABLE_TITLES; table 5 is table 1 on the robot given, the
     ALOHA suite from `main`), under its heading and with the command that reproduces it.
-    `sampling_steps` overrides the BICPO-VLA bundles' own (`Method`)."""
+    `sampling_steps` overrides the BICPO-VLA bundles' own (`Method`); `workers` processes run
+    the episodes (`evaluate_settings`: the numbers do not depend on it)."""
     if number not in TABLE_TITLES:
-        raise ValueError(f"table {number}: known tables are {sorted(TABLE_TITLES)}")
+        raise EvaluationError(f"table {number}: known tables are {sorted(TABLE_TITLES)}")
     bundle_flag = "--aloha-bundles" if number == 5 else "--bundles"
     shown = bundles.resolve().relative_to(Path.cwd()) if bundles.resolve().is_relative_to(Path.cwd()) else bundles
     command = f"python -m bicpo_wbc.evaluate --tables {number} {bundle_flag} {shown} --episodes {episodes} --seed {seed}"
@@ -378,10 +512,10 @@ def run_table(
     if sampling_steps is not None:
         command += f" --sampling-steps {sampling_steps}"
     parts = [f"### Table {number}. {TABLE_TITLES[number]}", f"Command: `{command}`"]
-    run = functools.partial(evaluate_method, robot=robot, episodes=episodes, seed=seed)
+    run = functools.partial(evaluate_settings, robot=robot, episodes=episodes, seed=seed, workers=workers)
     if number in (1, 5):
         methods, missing = _methods(bundles, HANDOFF_ROWS, sampling_steps)
-        results = [run(m, delay="random") for m in methods]
+        results = run([Setting(m, "random") for m in methods])
         figure = plot_handoffs(results, figures / f"{robot}_handoffs.png", pairs=TRACE_PAIRS)
         parts.append(table(results))
         if missing:
@@ -389,10 +523,10 @@ def run_table(
         parts.append(f"![handoff traces and cost distributions]({figure.name})")
     elif number == 2:
         methods, _ = _methods(bundles, DELAY_ROWS, sampling_steps)
-        parts.append(table([run(m, delay=d) for m in methods for d in ("3", "4", "5", "random")]))
+        parts.append(table(run([Setting(m, d) for m in methods for d in ("3", "4", "5", "random")])))
     else:
         methods, missing = _methods(bundles, DELAY_ROWS if number == 3 else ABLATION_ROWS, sampling_steps)
-        parts.append(table([run(m, delay="random", chain_length=5) for m in methods], chains=True))
+        parts.append(table(run([Setting(m, "random", chain_length=5) for m in methods]), chains=True))
         if missing:
             parts.append("Not built for this run: " + "; ".join(missing) + ".")
     return "\n\n".join(parts)
@@ -410,7 +544,7 @@ def write_section(path: Path, key: str, markdown: str) -> None:
     path.write_text(text)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     import argparse
     import datetime
     import platform
@@ -419,7 +553,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description="Fixed-seed evaluation tables into docs/RESULTS.md: 1-4 on --robot, 5 on the ALOHA suite."
     )
-    parser.add_argument("--robot", default="panda", help="the suite of tables 1-4")
+    parser.add_argument("--robot", default="panda", choices=sorted(POLICY_SECONDS), help="the suite of tables 1-4")
     parser.add_argument("--bundles", type=Path, default=None, help="bundles of tables 1-4 (default: the shipped ones)")
     parser.add_argument("--aloha-bundles", type=Path, default=packaged / "aloha", help="bundles of table 5")
     parser.add_argument("--episodes", type=int, default=10)
@@ -430,9 +564,15 @@ def main() -> None:
         "--sampling-steps", type=int, default=None,
         help="Euler steps of every BICPO-VLA bundle instead of its own (1: the paper's two expert evaluations)",
     )  # fmt: skip
-    args = parser.parse_args()
+    parser.add_argument(
+        "--workers", type=int, default=1,
+        help="processes that run the episodes, torch on one thread each (default 1; the numbers do not depend on it)",
+    )  # fmt: skip
+    args = parser.parse_args(argv)
     if args.sampling_steps is not None and args.sampling_steps < 1:
         parser.error(f"--sampling-steps {args.sampling_steps}: expected at least 1")
+    if args.workers < 1:
+        parser.error(f"--workers {args.workers}: expected at least 1")
     try:
         tables = [int(t) for t in args.tables.split(",")]
         if not set(tables) <= set(TABLE_TITLES):
@@ -446,7 +586,7 @@ def main() -> None:
         robot, folder = ("aloha", args.aloha_bundles) if number == 5 else (args.robot, bundles)
         markdown = run_table(
             number, robot, folder, episodes=args.episodes, seed=args.seed, figures=args.results.parent,
-            sampling_steps=args.sampling_steps,
+            sampling_steps=args.sampling_steps, workers=args.workers,
         )  # fmt: skip
         write_section(args.results, f"{robot}:table{number}", f"{markdown}\n\n{stamp}")
         print(markdown, flush=True)

@@ -7,7 +7,11 @@ the project's own commands), runs a set of fixed-seed episodes of the robot's ta
 asynchronous executor with inference delay, and prints success rate, J_jump and J_trend of the
 chosen policy beside the same policy without its continuation stage and beside the naive
 flow-matching host. It writes the table (Markdown and JSON), a plot of handoff traces and cost
-distributions, and with --render a GIF of one episode, to --out.
+distributions, and with --render a GIF of one episode, to --out. --workers N runs the episodes in
+N processes, with the same numbers as one.
+
+The module imports only the standard library at its top: `--help` and bad values answer at
+once, and torch, MuJoCo and Pinocchio load when the run starts.
 """
 
 from __future__ import annotations
@@ -17,14 +21,12 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on a CPU; must precede mujoco
 
 import argparse  # noqa: E402
+import importlib.util  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from importlib import resources  # noqa: E402
 from pathlib import Path  # noqa: E402
-
-import robots  # noqa: E402
-from bicpo_wbc.train.bundle import BundleError  # noqa: E402
 
 #: Policy kinds the main job runs, and the bundles of its comparison rows per kind.
 POLICIES = ("bicpo", "flow-matching", "rtc", "legato")
@@ -39,6 +41,20 @@ _NAIVE = ("flow matching, naive async", "flow-matching")
 
 class UsageError(ValueError):
     """A bad command-line value; printed as one line."""
+
+
+def available_robots() -> tuple[str, ...]:
+    """The robots `robots.available_robots()` names (its folders with a robot.toml), found
+    without importing `robots`, whose models import MuJoCo and Pinocchio."""
+    spec = importlib.util.find_spec("robots")
+    folders = [Path(p) for p in spec.submodule_search_locations] if spec is not None else []
+    return tuple(sorted(toml.parent.name for folder in folders for toml in folder.glob("*/robot.toml")))
+
+
+def default_workers() -> int:
+    """--workers when not given: two processes where two cores are available to this one, else one."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return min(2, cores)
 
 
 def parse_delay(text: str) -> str:
@@ -65,7 +81,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Run BICPO-VLA (or a host policy) on a robot's task suite with inference delay and "
         "compare success rate and handoff costs.",
     )
-    parser.add_argument("--robot", default="panda", help=f"robot: {', '.join(robots.available_robots())}")
+    parser.add_argument("--robot", default="panda", help=f"robot: {', '.join(available_robots())}")
     parser.add_argument("--policy", default="bicpo", help=f"policy: {', '.join(POLICIES)} (default bicpo)")
     parser.add_argument(
         "--delay", default="3,4,5", help="inference delay k in control cycles: an int, a set '3,4,5' (default), or 'wallclock'"
@@ -73,6 +89,11 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--episodes", default="10", help="episodes per method (default 10)")
     parser.add_argument("--seed", default="0", help="seed of the episode set (default 0)")
     parser.add_argument("--out", default="bicpo_run", help="output folder (default ./bicpo_run)")
+    parser.add_argument(
+        "--workers", default=str(default_workers()),
+        help="processes that run the episodes, torch on one thread each; the numbers do not depend on it "
+        f"(default {default_workers()}: two where two cores are available)",
+    )  # fmt: skip
     parser.add_argument("--render", action="store_true", help="also write a GIF of the first episode")
     parser.add_argument(
         "--train", action="store_true", help="build the policies from scratch (demonstrations, imitation, warm-up, DPO)"
@@ -93,26 +114,31 @@ def _int(name: str, text: str, minimum: int) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        if args.robot not in robots.available_robots():
-            raise UsageError(f"--robot {args.robot!r}: available robots: {', '.join(robots.available_robots())}")
+        if args.robot not in available_robots():
+            raise UsageError(f"--robot {args.robot!r}: available robots: {', '.join(available_robots())}")
         if args.policy not in POLICIES:
             raise UsageError(f"--policy {args.policy!r}: expected one of {', '.join(POLICIES)}")
         delay = parse_delay(args.delay)
         episodes = _int("episodes", args.episodes, 1)
         seed = _int("seed", args.seed, 0)
-        out = Path(args.out)
-        return _run(args.robot, args.policy, delay, episodes, seed, out, args.render, args.train)
+        workers = _int("workers", args.workers, 1)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from bicpo_wbc.train.bundle import BundleError
+
+    try:
+        return _run(args.robot, args.policy, delay, episodes, seed, Path(args.out), args.render, args.train, workers)
     except BundleError as exc:  # a missing, corrupt or mismatched checkpoint
         print(f"error: {exc}", file=sys.stderr)
         return 1
 
 
-def _run(robot: str, policy: str, delay: str, episodes: int, seed: int, out: Path, render: bool, train: bool) -> int:
+def _run(
+    robot: str, policy: str, delay: str, episodes: int, seed: int, out: Path, render: bool, train: bool, workers: int
+) -> int:  # fmt: skip
     from bicpo_wbc.evaluate import (
-        Method, as_json, evaluate_method, plot_handoffs, render_episode, single_threaded, table,
+        Method, Setting, as_json, evaluate_settings, plot_handoffs, render_episode, single_threaded, table,
     )  # fmt: skip
 
     single_threaded()
@@ -129,7 +155,8 @@ def _run(robot: str, policy: str, delay: str, episodes: int, seed: int, out: Pat
         # DPO found no preference pairs for this robot (its report says why): say so in the row
         rows[0] = ("BICPO-VLA (no DPO: no valid preference pairs, see bicpo-dpo.json)", "bicpo-warmup")
     methods = [Method(name, bundles / folder) for name, folder in rows]
-    results = [evaluate_method(method, robot, episodes=episodes, delay=delay, seed=seed) for method in methods]
+    settings = [Setting(method, delay) for method in methods]
+    results = evaluate_settings(settings, robot, episodes=episodes, seed=seed, workers=workers)
     markdown = table(results)
     print(markdown)
     (out / "results.md").write_text(

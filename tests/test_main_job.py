@@ -23,6 +23,8 @@ def _run(*args):
         (["--delay", "0"], "--delay '0': delays must be >= 1"),
         (["--episodes", "-3"], "--episodes -3: must be >= 1"),
         (["--seed", "x"], "--seed 'x': expected an integer"),
+        (["--workers", "0"], "--workers 0: must be >= 1"),
+        (["--workers", "2.5"], "--workers '2.5': expected an integer"),
     ],
 )
 def test_bad_values_give_one_line_and_a_nonzero_exit(args, message):
@@ -35,8 +37,29 @@ def test_bad_values_give_one_line_and_a_nonzero_exit(args, message):
 def test_help_documents_every_flag():
     done = _run("--help")
     assert done.returncode == 0
-    for flag in ("--robot", "--policy", "--delay", "--episodes", "--seed", "--out", "--render", "--train"):
+    for flag in ("--robot", "--policy", "--delay", "--episodes", "--seed", "--out", "--workers", "--render", "--train"):
         assert flag in done.stdout
+
+
+def test_the_command_line_loads_no_heavy_module_before_the_run():
+    heavy = ("torch", "mujoco", "pinocchio", "mink", "scipy", "matplotlib", "robots", "bicpo_wbc.sim")
+    code = (
+        "import sys\n"
+        "import bicpo_wbc.run as run\n"
+        "run._parser().format_help()\n"
+        "assert run.main(['--robot', 'ur5']) == 2\n"
+        f"print(sorted(m for m in {heavy!r} if m in sys.modules))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
+
+
+def test_the_robots_listed_without_importing_them_are_the_shipped_ones():
+    import robots
+    from bicpo_wbc.run import available_robots
+
+    assert available_robots() == robots.available_robots() and "panda" in available_robots()
 
 
 def test_a_missing_checkpoint_names_the_file(tmp_path, monkeypatch, capsys):

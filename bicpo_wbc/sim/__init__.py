@@ -15,97 +15,73 @@ Modules: objects (what an object is), scenes (the two tabletop suites), predicat
 success tests), symbolic (the state chains reason in), tasks (instructions, sampling),
 observations (proprioception and object tokens), render (RGB frames; needs MUJOCO_GL=egl on a
 machine without a display), experts (scripted task-space experts, one per instruction type).
+
+The public names below are re-exported here and imported on first use, so that importing one
+module (`bicpo_wbc.sim.scenes`, say) does not import them all (the experts bring in mink and
+scipy, the scenes MuJoCo).
 """
 
-from bicpo_wbc.sim.errors import RenderError, SceneError, SimError, TaskError
-from bicpo_wbc.sim.experts import Expert, ExpertConfig, ExpertError, make_expert
-from bicpo_wbc.sim.objects import CATEGORIES, COLORS, ObjectSpec
-from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM, TOKEN_LAYOUT, Observation, object_tokens, observe
-from bicpo_wbc.sim.render import SceneRenderer
-from bicpo_wbc.sim.scenes import (
-    AlohaTabletopConfig,
-    Gripper,
-    GripperSpec,
-    Layout,
-    PandaTabletopConfig,
-    Poses,
-    Scene,
-    SceneObject,
-    aloha_tabletop,
-    block_name,
-    cube_name,
-    make_scene,
-    pad_name,
-    panda_tabletop,
-)
-from bicpo_wbc.sim.symbolic import TABLE, WorldState, world_state
-from bicpo_wbc.sim.tasks import (
-    TASK_TYPES,
-    Handover,
-    Insert,
-    NextTo,
-    PickUp,
-    PlaceOnPad,
-    Push,
-    Slide,
-    Stack,
-    StackCubes,
-    Task,
-    all_tasks,
-    feasible_tasks,
-    sample_chain,
-    sample_task,
-)
+from importlib import import_module
 
-__all__ = [
-    "CATEGORIES",
-    "COLORS",
-    "MAX_OBJECTS",
-    "TABLE",
-    "TASK_TYPES",
-    "TOKEN_DIM",
-    "TOKEN_LAYOUT",
-    "AlohaTabletopConfig",
-    "Expert",
-    "ExpertConfig",
-    "ExpertError",
-    "Gripper",
-    "GripperSpec",
-    "Handover",
-    "Insert",
-    "Layout",
-    "NextTo",
-    "ObjectSpec",
-    "Observation",
-    "PandaTabletopConfig",
-    "PickUp",
-    "PlaceOnPad",
-    "Poses",
-    "Push",
-    "RenderError",
-    "Scene",
-    "SceneError",
-    "SceneObject",
-    "SceneRenderer",
-    "SimError",
-    "Slide",
-    "Stack",
-    "StackCubes",
-    "Task",
-    "TaskError",
-    "WorldState",
-    "aloha_tabletop",
-    "all_tasks",
-    "block_name",
-    "cube_name",
-    "feasible_tasks",
-    "make_expert",
-    "make_scene",
-    "object_tokens",
-    "observe",
-    "pad_name",
-    "panda_tabletop",
-    "sample_chain",
-    "sample_task",
-    "world_state",
-]
+_EXPORTS = {
+    "RenderError": "bicpo_wbc.sim.errors",
+    "SceneError": "bicpo_wbc.sim.errors",
+    "SimError": "bicpo_wbc.sim.errors",
+    "TaskError": "bicpo_wbc.sim.errors",
+    "Expert": "bicpo_wbc.sim.experts",
+    "ExpertConfig": "bicpo_wbc.sim.experts",
+    "ExpertError": "bicpo_wbc.sim.experts",
+    "make_expert": "bicpo_wbc.sim.experts",
+    "CATEGORIES": "bicpo_wbc.sim.objects",
+    "COLORS": "bicpo_wbc.sim.objects",
+    "ObjectSpec": "bicpo_wbc.sim.objects",
+    "MAX_OBJECTS": "bicpo_wbc.sim.observations",
+    "TOKEN_DIM": "bicpo_wbc.sim.observations",
+    "TOKEN_LAYOUT": "bicpo_wbc.sim.observations",
+    "Observation": "bicpo_wbc.sim.observations",
+    "object_tokens": "bicpo_wbc.sim.observations",
+    "observe": "bicpo_wbc.sim.observations",
+    "SceneRenderer": "bicpo_wbc.sim.render",
+    "AlohaTabletopConfig": "bicpo_wbc.sim.scenes",
+    "Gripper": "bicpo_wbc.sim.scenes",
+    "GripperSpec": "bicpo_wbc.sim.scenes",
+    "Layout": "bicpo_wbc.sim.scenes",
+    "PandaTabletopConfig": "bicpo_wbc.sim.scenes",
+    "Poses": "bicpo_wbc.sim.scenes",
+    "Scene": "bicpo_wbc.sim.scenes",
+    "SceneObject": "bicpo_wbc.sim.scenes",
+    "aloha_tabletop": "bicpo_wbc.sim.scenes",
+    "block_name": "bicpo_wbc.sim.scenes",
+    "cube_name": "bicpo_wbc.sim.scenes",
+    "make_scene": "bicpo_wbc.sim.scenes",
+    "pad_name": "bicpo_wbc.sim.scenes",
+    "panda_tabletop": "bicpo_wbc.sim.scenes",
+    "TABLE": "bicpo_wbc.sim.symbolic",
+    "WorldState": "bicpo_wbc.sim.symbolic",
+    "world_state": "bicpo_wbc.sim.symbolic",
+    "TASK_TYPES": "bicpo_wbc.sim.tasks",
+    "Handover": "bicpo_wbc.sim.tasks",
+    "Insert": "bicpo_wbc.sim.tasks",
+    "NextTo": "bicpo_wbc.sim.tasks",
+    "PickUp": "bicpo_wbc.sim.tasks",
+    "PlaceOnPad": "bicpo_wbc.sim.tasks",
+    "Push": "bicpo_wbc.sim.tasks",
+    "Slide": "bicpo_wbc.sim.tasks",
+    "Stack": "bicpo_wbc.sim.tasks",
+    "StackCubes": "bicpo_wbc.sim.tasks",
+    "Task": "bicpo_wbc.sim.tasks",
+    "all_tasks": "bicpo_wbc.sim.tasks",
+    "feasible_tasks": "bicpo_wbc.sim.tasks",
+    "sample_chain": "bicpo_wbc.sim.tasks",
+    "sample_task": "bicpo_wbc.sim.tasks",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'bicpo_wbc.sim' has no attribute {name!r}")
+    value = getattr(import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
