@@ -1,13 +1,26 @@
-"""Dataset storage: exact round trip, LeRobot-style layout, statistics, (r, k) pairs."""
+"""Dataset storage: exact round trip, subsets, the earlier layout, statistics, (r, k) pairs.
+
+The LeRobot v3.0 layout itself is held in tests/test_lerobot_format.py."""
 
 import dataclasses
 import json
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from bicpo_wbc.data import DatasetError, Episode, generate_episodes, load_dataset, request_pairs, write_dataset
+from bicpo_wbc.data import (
+    DatasetError,
+    Episode,
+    LegacyDatasetWarning,
+    generate_episodes,
+    load_dataset,
+    main,
+    request_pairs,
+    rewrite_dataset,
+    write_dataset,
+)
 
 
 def make_synthetic_episode(seed: int, n: int = 3, length: int = 12) -> Episode:
@@ -29,36 +42,106 @@ def make_synthetic_episode(seed: int, n: int = 3, length: int = 12) -> Episode:
     )
 
 
-def test_round_trip_is_exact_and_the_layout_is_lerobots(tmp_path):
+def test_round_trip_is_exact(tmp_path):
     episodes = [make_synthetic_episode(s) for s in range(4)]
     root = write_dataset(tmp_path / "ds", episodes, robot="panda", fps=20.0)
     dataset = load_dataset(root)
-    assert dataset.robot == "panda"
+    assert dataset.robot == "panda" and dataset.indices == (0, 1, 2, 3)
     for original, loaded in zip(episodes, dataset.episodes):
         assert loaded.instruction == original.instruction and loaded.success == original.success
+        assert loaded.seed == original.seed
         for name, value in original.columns().items():
+            assert loaded.columns()[name].dtype == value.dtype
             np.testing.assert_array_equal(loaded.columns()[name], value)
     info = json.loads((root / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 4 and info["total_frames"] == 48 and info["total_tasks"] == 2
-    assert info["features"]["action"] == {"dtype": "float64", "shape": [3]}
-    table = pq.read_table(root / "data" / "chunk-000" / "episode_000002.parquet")
-    assert table.column("index").to_pylist() == list(range(24, 36))
-    assert set(table.column("episode_index").to_pylist()) == {2}
-    tasks = [json.loads(line) for line in (root / "meta" / "tasks.jsonl").read_text().splitlines()]
-    assert tasks[table.column("task_index")[0].as_py()]["task"] == episodes[2].instruction
+    assert info["features"]["action"] == {"dtype": "float64", "shape": [3], "names": None}
+    table = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet")
+    rows = np.flatnonzero(table.column("episode_index").to_numpy() == 2)
+    assert table.column("index").to_numpy()[rows].tolist() == list(range(24, 36))
+    tasks = pq.read_table(root / "meta" / "tasks.parquet").column("task").to_pylist()
+    assert tasks[table.column("task_index")[int(rows[0])].as_py()] == episodes[2].instruction
+
+
+def test_a_subset_of_episodes_loads_in_the_order_asked(tmp_path):
+    episodes = [make_synthetic_episode(s) for s in range(5)]
+    root = write_dataset(tmp_path / "ds", episodes, robot="panda", fps=20.0, data_files_size_in_mb=0.004)
+    subset = load_dataset(root, episodes=[3, 0])
+    assert subset.indices == (3, 0)
+    np.testing.assert_array_equal(subset.episodes[0].servo_v, episodes[3].servo_v)
+    np.testing.assert_array_equal(subset.episodes[1].action, episodes[0].action)
+    with pytest.raises(DatasetError, match=r"episodes \[7\] asked for, the dataset has episodes 0..4"):
+        load_dataset(root, episodes=[1, 7])
 
 
 def test_the_first_labelled_cycle_round_trips_and_old_records_read_as_zero(tmp_path):
     episodes = [dataclasses.replace(make_synthetic_episode(0), labelled_from=5), make_synthetic_episode(1)]
     root = write_dataset(tmp_path / "ds", episodes, robot="panda", fps=20.0)
     assert [e.labelled_from for e in load_dataset(root).episodes] == [5, 0]
-    records = [json.loads(line) for line in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
-    for record in records:
-        del record["labelled_from"]  # a dataset written before corrections existed
-    (root / "meta" / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
-    assert [e.labelled_from for e in load_dataset(root).episodes] == [0, 0]
+    old = write_legacy_dataset(tmp_path / "old", episodes, labelled_from=False)  # before corrections existed
+    with pytest.warns(LegacyDatasetWarning):
+        assert [e.labelled_from for e in load_dataset(old).episodes] == [0, 0]
     with pytest.raises(DatasetError, match="labelled_from = 12"):
         write_dataset(tmp_path / "bad", [dataclasses.replace(episodes[1], labelled_from=12)], robot="panda", fps=20.0)
+
+
+def write_legacy_dataset(root, episodes, *, labelled_from=True):
+    """The layout this package wrote before LeRobot's v3.0 (codebase_version "v2.1"): one
+    parquet file per episode, JSON-lines metadata, the object tokens as observation.objects."""
+    (root / "meta").mkdir(parents=True)
+    tasks = sorted({e.instruction for e in episodes})
+    records, index = [], 0
+    for e, episode in enumerate(episodes):
+        columns = dict(episode.columns())
+        columns["observation.objects"] = columns.pop("observation.environment_state")
+        table = {name: pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1]) for name, v in columns.items()}
+        t = episode.length
+        table["timestamp"] = pa.array((np.arange(t) / 20.0).astype(np.float32))
+        table["frame_index"] = pa.array(np.arange(t))
+        table["episode_index"] = pa.array(np.full(t, e))
+        table["index"] = pa.array(np.arange(index, index + t))
+        table["task_index"] = pa.array(np.full(t, tasks.index(episode.instruction)))
+        path = root / "data" / "chunk-000" / f"episode_{e:06d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(table), path)
+        index += t
+        record = {"episode_index": e, "tasks": [episode.instruction], "length": t, "success": episode.success,
+                  "seed": episode.seed}  # fmt: skip
+        if labelled_from:
+            record["labelled_from"] = episode.labelled_from
+        records.append(record)
+    (root / "meta" / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in enumerate(tasks)))
+    info = {"codebase_version": "v2.1", "robot_type": "panda", "fps": 20.0, "total_episodes": len(episodes),
+            "total_frames": index, "total_tasks": len(tasks), "chunks_size": 1000,
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "features": {name: {"dtype": str(v.dtype), "shape": [v.shape[1]]} for name, v in columns.items()}}  # fmt: skip
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    dataset_stats = {name: {"mean": [0.0], "std": [1.0]} for name in columns}
+    (root / "meta" / "stats.json").write_text(json.dumps(dataset_stats))
+    return root
+
+
+def test_datasets_in_the_earlier_layout_still_load_and_rewrite_as_v3(tmp_path, capsys):
+    episodes = [dataclasses.replace(make_synthetic_episode(0), labelled_from=3), make_synthetic_episode(1)]
+    old = write_legacy_dataset(tmp_path / "old", episodes)
+    with pytest.warns(LegacyDatasetWarning, match="python -m bicpo_wbc.data rewrite"):
+        legacy = load_dataset(old)
+    for original, loaded in zip(episodes, legacy.episodes):
+        for name, value in original.columns().items():
+            np.testing.assert_array_equal(loaded.columns()[name], value)
+    main(["rewrite", str(old), "--out", str(tmp_path / "new")])
+    assert "2 episodes, 24 frames, v3.0" in capsys.readouterr().out
+    rewrite_dataset(old)  # in place: the per-episode files and JSON-lines metadata go
+    for root in (tmp_path / "new", old):
+        assert json.loads((root / "meta" / "info.json").read_text())["codebase_version"] == "v3.0"
+        assert [p.name for p in sorted(root.glob("data/*/*.parquet"))] == ["file-000.parquet"]
+        assert not list(root.glob("meta/*.jsonl"))
+        rewritten = load_dataset(root)
+        assert [e.labelled_from for e in rewritten.episodes] == [3, 0]
+        for original, loaded in zip(episodes, rewritten.episodes):
+            for name, value in original.columns().items():
+                np.testing.assert_array_equal(loaded.columns()[name], value)
 
 
 def test_statistics_are_computed_over_every_frame(tmp_path):
@@ -99,13 +182,39 @@ def test_bad_datasets_name_the_file(tmp_path):
     with pytest.raises(DatasetError, match="info.json: missing"):
         load_dataset(tmp_path / "absent")
     root = write_dataset(tmp_path / "ds", [make_synthetic_episode(0)], robot="panda", fps=20.0)
-    (root / "data" / "chunk-000" / "episode_000000.parquet").write_bytes(b"not parquet")
-    with pytest.raises(DatasetError, match="episode_000000.parquet: cannot read episode 0"):
+    (root / "data" / "chunk-000" / "file-000.parquet").write_bytes(b"not parquet")
+    with pytest.raises(DatasetError, match=r"file-000.parquet: cannot read episodes \[0\]"):
         load_dataset(root)
     broken = make_synthetic_episode(1)
     broken.action[2, 0] = np.nan
     with pytest.raises(DatasetError, match="action has non-finite"):
         write_dataset(tmp_path / "bad", [broken], robot="panda", fps=20.0)
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps({**info, "codebase_version": "v4.0"}))
+    with pytest.raises(DatasetError, match="codebase_version 'v4.0', expected 'v3.0'"):
+        load_dataset(root)
+
+
+def test_frames_that_disagree_with_the_episode_metadata_are_refused(tmp_path):
+    root = write_dataset(tmp_path / "ds", [make_synthetic_episode(0), make_synthetic_episode(1)], robot="panda", fps=20.0)
+    path = root / "data" / "chunk-000" / "file-000.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table.slice(0, table.num_rows - 1), path)  # the last frame of episode 1 lost
+    with pytest.raises(DatasetError, match="episode 1 has 11 frames .* expected 12 with index 12..23"):
+        load_dataset(root)
+
+
+def test_a_rewrite_leaves_no_file_of_the_earlier_dataset_behind(tmp_path):
+    root = write_dataset(tmp_path / "ds", [make_synthetic_episode(s) for s in range(4)], robot="panda", fps=20.0,
+                         data_files_size_in_mb=0.004)  # fmt: skip
+    assert len(list(root.glob("data/*/*.parquet"))) > 1
+    (root / "README.md").write_text("kept")
+    write_dataset(root, [make_synthetic_episode(7)], robot="panda", fps=20.0)
+    assert [p.relative_to(root).as_posix() for p in sorted(root.glob("**/*.parquet"))] == [
+        "data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet", "meta/tasks.parquet"]  # fmt: skip
+    assert (root / "README.md").read_text() == "kept" and not list(tmp_path.glob(".ds.writing-*"))
+    assert [e.seed for e in load_dataset(root).episodes] == [7]
 
 
 def test_one_scene_is_demonstrated_under_several_instructions():
