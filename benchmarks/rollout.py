@@ -1,58 +1,157 @@
-"""Rollout cost beside simulating the same k control periods in MuJoCo, and Pinocchio FK time.
+"""Rollout cost beside simulating the same k control cycles in MuJoCo, and the range check's paths.
 
-    python benchmarks/rollout.py [--repeats 200] [--k 5]
+    python benchmarks/rollout.py [--requests 20] [--repeats 30] [--k 5] [--baseline 4a3271e]
 
-Prints, per robot and command stream, the median time of one rollout (k cycles of Ruckig + FK
-at the handoff), of the MuJoCo servo executing the same k cycles, their ratio, and the median
-time of one FK call. Streams: "smooth", commands moving at 30% of v_max in a fixed random
-direction (what chunks look like); "random", a random walk that turns every cycle at up to 50%
-of v_max (the worst case: long Ruckig trajectories that come near limits get their exact
-position range checked).
+Per robot and command stream, over `requests` requests, each timed `repeats` times with the
+variants interleaved (the machine may be shared), the mean of the per-request median times of:
+
+- rollout: `HandoffRollout.roll` (k cycles of Ruckig planning, their limit check, FK at the
+  handoff), the range bound deciding which degrees of freedom get the exact range;
+- exact: the same with the exact range of every degree of freedom (`exact_everywhere`);
+- baseline: the same rollout on `controllers.timing` and `controllers.extrema` as they were at the
+  git commit `--baseline` (the last one before the bound; "-" to skip);
+- MuJoCo sim: the servo executing the same k cycles (its planning included);
+- FK: one `Robot.fk_with_velocity` call.
+
+Streams: "smooth", from rest, commands moving at 30% of v_max in a fixed random direction (what
+chunks look like); "random", from rest, a random walk that turns every cycle at up to 50% of v_max;
+"near", moving starts near the limits: half of the channels 0.5-5% of their range from a limit,
+moving toward it at up to half the speed that can still brake there, commanded on toward it and
+held at it, the others as "random" from a moving start. Every request's rollouts must agree bit
+for bit; a request the servo refuses (TrajectoryError) is drawn again.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 
 import robots
 from bicpo_wbc.rollout import HandoffRollout
+from controllers.errors import TrajectoryError
 from controllers.servo import MujocoServo
-from timing import median_seconds
+from controllers.timing import JointTiming, ServoState
+
+STREAMS = ("smooth", "random", "near")
+REPOSITORY = Path(__file__).resolve().parents[1]
+
+
+def baseline_timing(commit: str):
+    """The JointTiming class of `controllers/timing.py` at `commit`, on that commit's extrema."""
+    modules = {}
+    for name in ("extrema", "timing"):
+        source = subprocess.run(
+            ["git", "show", f"{commit}:controllers/{name}.py"], cwd=REPOSITORY, check=True, capture_output=True, text=True
+        ).stdout
+        source = source.replace("from controllers.extrema import", "from baseline_extrema import")
+        spec = importlib.util.spec_from_loader(f"baseline_{name}", loader=None)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module
+        exec(compile(source, f"{commit}:controllers/{name}.py", "exec"), module.__dict__)
+        modules[name] = module
+    return modules["timing"].JointTiming
+
+
+def request(robot, stream: str, k: int, rng: np.random.Generator) -> tuple[ServoState, np.ndarray]:
+    """One request of `stream`: the servo state at the request and the k outgoing commands (k, n)."""
+    spec = robot.spec
+    period_step = spec.velocity_max * spec.control_period
+    q = robot.random_configuration(rng, margin=0.2)
+    if stream == "smooth":
+        return ServoState.at_rest(q), np.clip(
+            q + np.cumsum(np.tile(rng.choice([-0.3, 0.3], spec.n) * period_step, (k, 1)), axis=0),
+            spec.position_min, spec.position_max,
+        )  # fmt: skip
+    steps = rng.uniform(-0.5, 0.5, (k, spec.n)) * period_step
+    if stream == "random":
+        return ServoState.at_rest(q), np.clip(q + np.cumsum(steps, axis=0), spec.position_min, spec.position_max)
+    width = spec.position_max - spec.position_min
+    v = rng.uniform(-0.3, 0.3, spec.n) * spec.velocity_max
+    near = rng.random(spec.n) < 0.5
+    side = rng.choice([-1.0, 1.0], spec.n)
+    limit = np.where(side > 0, spec.position_max, spec.position_min)
+    gap = rng.uniform(0.005, 0.05, spec.n) * width
+    a, j = spec.acceleration_max, spec.jerk_max
+    lag = a / (2 * j)
+    brakeable = a * (np.sqrt(lag**2 + 2 * gap / a) - lag)  # v^2/(2a) + v a/(2j) = gap
+    q = np.where(near, limit - side * gap, q)
+    v = np.where(near, side * rng.uniform(0.0, 0.5, spec.n) * np.minimum(brakeable, spec.velocity_max), v)
+    steps = np.where(near, side * np.abs(v) * spec.control_period, steps)
+    command = np.clip(q + v * spec.control_period, spec.position_min, spec.position_max)
+    commands = np.clip(command + np.cumsum(steps, axis=0), spec.position_min, spec.position_max)
+    return ServoState(q=q, v=v, a=np.zeros(spec.n), command=command), commands
+
+
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--requests", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--k", type=int, default=5)
+    parser.add_argument("--baseline", default="4a3271e", help='git commit of the old range check, "-" to skip')
     args = parser.parse_args()
+    old_timing = None if args.baseline == "-" else baseline_timing(args.baseline)
     print(f"machine: {platform.machine()} {platform.processor() or ''}, python {platform.python_version()}")
-    print(f"{'robot':6s} {'stream':7s} {'rollout':>10s} {'MuJoCo sim':>11s} {'sim/rollout':>12s} {'FK':>8s}")
-    for name, stream in [(r, s) for r in robots.available_robots() for s in ("smooth", "random")]:
+    print(f"{args.requests} requests x {args.repeats} repeats, k = {args.k}; times: mean of per-request medians")
+    header = f"{'robot':6s} {'stream':7s} {'rollout':>8s} {'exact':>8s} {'baseline':>9s} {'MuJoCo sim':>11s}"
+    header += f" {'sim/rollout':>12s} {'sim/baseline':>13s} {'exact/rollout':>14s} {'baseline/rollout':>17s} {'FK':>7s}"
+    print(header)
+    for name in robots.available_robots():
         robot = robots.load_robot(name)
-        spec = robot.spec
-        rollout, servo = HandoffRollout(robot), MujocoServo(robot)
-        rng = np.random.default_rng(0)
-        q0 = robot.random_configuration(rng, margin=0.2)
-        period_step = spec.velocity_max * spec.control_period
-        if stream == "smooth":
-            steps = np.tile(rng.choice([-0.3, 0.3], spec.n) * period_step, (args.k, 1))
-        else:
-            steps = rng.uniform(-0.5, 0.5, (args.k, spec.n)) * period_step
-        commands = np.clip(q0 + np.cumsum(steps, axis=0), spec.position_min, spec.position_max)
-        start_state = servo.reset(q0)
+        variants = {"rollout": HandoffRollout(robot), "exact": HandoffRollout(robot)}
+        variants["exact"].timing = JointTiming(robot.spec, exact_everywhere=True)
+        if old_timing is not None:
+            variants["baseline"] = HandoffRollout(robot)
+            variants["baseline"].timing = old_timing(robot.spec)
+        servo = MujocoServo(robot)
+        for stream in STREAMS:
+            rng = np.random.default_rng(0)
+            means = {key: [] for key in (*variants, "sim", "fk")}
+            refused = 0
+            while len(means["sim"]) < args.requests:
+                state, commands = request(robot, stream, args.k, rng)
+                try:
+                    ends = [variant.roll(state, commands).handoff for variant in variants.values()]
+                except TrajectoryError:
+                    refused += 1
+                    continue
+                if any(end.vector().tobytes() != ends[0].vector().tobytes() for end in ends):
+                    raise AssertionError(f"{name} {stream}: the rollout variants disagree")
 
-        def simulate():
-            servo.reset(q0)
-            for command in commands:
-                servo.execute(command)
+                def simulate():
+                    servo.reset(state.q, state.v, state.command)
+                    for command in commands:
+                        servo.execute(command)
 
-        t_roll = median_seconds(lambda: rollout.roll(start_state, commands), args.repeats, warm_up=False)
-        t_sim = median_seconds(simulate, max(args.repeats // 10, 5), warm_up=False)
-        t_fk = median_seconds(lambda: robot.fk(q0), args.repeats * 5, warm_up=False)
-        print(f"{name:6s} {stream:7s} {t_roll * 1e6:8.0f}us {t_sim * 1e3:9.2f}ms {t_sim / t_roll:11.1f}x {t_fk * 1e6:6.1f}us")
+                samples = {key: [] for key in means}
+                for repeat in range(args.repeats):
+                    order = list(variants.items())
+                    order = order[repeat % len(order) :] + order[: repeat % len(order)]
+                    for key, variant in order:
+                        samples[key].append(timed(lambda: variant.roll(state, commands)))
+                    if repeat % 5 == 0:
+                        samples["sim"].append(timed(simulate))
+                    samples["fk"].append(timed(lambda: robot.fk_with_velocity(state.q, state.v)))
+                for key, values in samples.items():
+                    means[key].append(np.median(values))
+            t = {key: float(np.mean(values)) for key, values in means.items()}
+            base = t.get("baseline", np.nan)
+            line = f"{name:6s} {stream:7s} {t['rollout'] * 1e6:6.0f}us {t['exact'] * 1e6:6.0f}us {base * 1e6:7.0f}us"
+            line += f" {t['sim'] * 1e3:9.2f}ms {t['sim'] / t['rollout']:11.1f}x {t['sim'] / base:12.1f}x"
+            line += f" {t['exact'] / t['rollout']:13.2f}x {base / t['rollout']:16.2f}x {t['fk'] * 1e6:5.1f}us"
+            print(line + (f"  ({refused} refused requests redrawn)" if refused else ""))
 
 
 if __name__ == "__main__":

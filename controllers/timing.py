@@ -11,8 +11,8 @@ servo's setpoints bit for bit.
 
 Never set Ruckig's intermediate waypoints here: the community edition sends them to a remote
 server. Ruckig also ignores position limits, and its free edition's `position_extrema` misses
-some extrema: every degree of freedom that could reach a limit within its trajectory is checked
-with the exact range of its jerk profiles (`controllers.extrema`).
+some extrema: every degree of freedom whose conservative range bound reaches a limit within its
+trajectory is checked with the exact range of its jerk profiles (`controllers.extrema`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError
-from controllers.extrema import trajectory_position_range
+from controllers.extrema import phase_position_range, position_range_bound, profile_phases
 from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
@@ -91,9 +91,12 @@ class JointTiming:
 
     Args:
         spec: the robot's limits and periods.
+        exact_everywhere: check every degree of freedom of every trajectory with the exact range
+            of its jerk profiles, not only those whose bound reaches a limit. The plans are the
+            same, only slower: the reference that tests and benchmarks hold the bound to.
     """
 
-    def __init__(self, spec: RobotSpec):
+    def __init__(self, spec: RobotSpec, *, exact_everywhere: bool = False):
         self.spec = spec
         self.n = spec.n
         self._q_min, self._q_max = spec.position_min, spec.position_max
@@ -106,8 +109,11 @@ class JointTiming:
         self._input.minimum_duration = spec.control_period
         self._input.target_acceleration = np.zeros(self.n)
         self._cycle_end = spec.servo_steps_per_cycle * spec.servo_period
-        self._zeros = np.zeros(self.n)
-        self._scratch = Trajectory(self.n)
+        self._exact_everywhere = exact_everywhere
+        self._rate_bounds = np.stack([self._v_max, self._a_max]) * (1 + _BOUND_SLACK)
+        self._q_low, self._q_high = self._q_min - POSITION_SLACK, self._q_max + POSITION_SLACK
+        self._zeros = [0.0] * self.n
+        self._scratch: list[Trajectory] = []  # one per cycle of run_checked
         # Constants of the braking-speed bound in stream_velocity.
         self._lag = self._a_max / (2 * self._j_max)
         self._lag_sq = self._lag**2
@@ -123,7 +129,7 @@ class JointTiming:
         bad = ~np.isfinite(target)
         if bad.any():
             raise InvalidTargetError(f"{name} is non-finite at channels {self._names(bad)}")
-        outside = (target < self._q_min - POSITION_SLACK) | (target > self._q_max + POSITION_SLACK)
+        outside = (target < self._q_low) | (target > self._q_high)
         if outside.any():
             detail = "; ".join(
                 f"{self.spec.channel_names[i]}={target[i]:.6g} not in [{self._q_min[i]:.6g}, {self._q_max[i]:.6g}]"
@@ -139,15 +145,15 @@ class JointTiming:
         for field, value in zip(fields, values):
             if value.shape != (self.n,):
                 raise InvalidStateError(f"state.{field} has shape {value.shape}, expected ({self.n},)")
-        stacked = np.stack(values)
+        stacked = np.array(values)
         if not np.isfinite(stacked).all():
             field = fields[int(np.flatnonzero(~np.isfinite(stacked).all(axis=1))[0])]
             raise InvalidStateError(f"state.{field} is non-finite at channels {self._names(~np.isfinite(getattr(state, field)))}")
-        for field, bound in (("v", self._v_max), ("a", self._a_max)):
-            over = np.abs(getattr(state, field)) > bound * (1 + _BOUND_SLACK)
-            if over.any():
-                raise InvalidStateError(f"state.{field} exceeds its limit at channels {self._names(over)}")
-        outside = (state.q < self._q_min - POSITION_SLACK) | (state.q > self._q_max + POSITION_SLACK)
+        over = np.abs(stacked[1:3]) > self._rate_bounds
+        if over.any():
+            row = int(np.argmax(over.any(axis=1)))
+            raise InvalidStateError(f"state.{'va'[row]} exceeds its limit at channels {self._names(over[row])}")
+        outside = (stacked[0] < self._q_low) | (stacked[0] > self._q_high)
         if outside.any():
             raise InvalidStateError(f"state.q outside the position limits at channels {self._names(outside)}")
 
@@ -175,8 +181,8 @@ class JointTiming:
         """
         target = self.check_target(target)
         trajectory = Trajectory(self.n)
-        self._set_current(state.q, state.v, state.a)
-        self._solve(trajectory, target, self.stream_velocity(state.command, target))
+        start = tuple(np.asarray(x, dtype=np.float64).tolist() for x in (state.q, state.v, state.a))
+        self._solve(trajectory, start, target.tolist(), self.stream_velocity(state.command, target).tolist())
         return CyclePlan(trajectory=trajectory, period=self._cycle_end, target=target)
 
     def step(self, state: ServoState, target: np.ndarray) -> ServoState:
@@ -187,74 +193,144 @@ class JointTiming:
         """The setpoint state after executing targets (k, n), one per control cycle.
 
         The targets must already have passed `check_target` (float64, finite, within limits).
-        This is the rollout's hot path: stream velocities for all k cycles at once, and each
-        cycle's end state handed to the next as Ruckig's own lists.
+        This is the rollout's hot path. It plans the k cycles' first attempts (toward each
+        target at its stream velocity) one after another, each from the end state of the one
+        before, then checks them against the limits together; the first that leaves them is
+        planned again with the more cautious attempts of `_solve`, and the cycles after it again
+        from its new end state. Every cycle so gets the plan that cycle-by-cycle planning gives.
         """
         previous = np.vstack([state.command[None, :], targets[:-1]])
-        stream = self.stream_velocity(previous, targets)
-        trajectory = self._scratch
-        q, v, a = state.q, state.v, state.a
-        for target, target_velocity in zip(targets, stream):
-            self._set_current(q, v, a)
-            self._solve(trajectory, target, target_velocity)
-            q, v, a = trajectory.at_time(self._cycle_end)
+        stream = self.stream_velocity(previous, targets).tolist()
+        goals = targets.tolist()
+        k = len(goals)
+        while len(self._scratch) < k:
+            self._scratch.append(Trajectory(self.n))
+        inp = self._input
+        end = tuple(np.asarray(x, dtype=np.float64).tolist() for x in (state.q, state.v, state.a))
+        first = 0
+        while first < k:
+            rows, failure = [], None
+            inp.synchronization = Synchronization.Time
+            for i in range(first, k):
+                trajectory = self._scratch[i]
+                inp.current_position, inp.current_velocity, inp.current_acceleration = end
+                inp.target_position = goals[i]
+                inp.target_velocity = stream[i]
+                try:
+                    self._calculate(trajectory, goals[i])
+                except TrajectoryError as error:  # raised below unless an earlier cycle is replanned
+                    failure = error
+                    break
+                rows.append(self._ends(end, trajectory))
+                end = trajectory.at_time(self._cycle_end)
+            checked = self._exact_ranges(self._scratch[first:], rows)
+            rejected = self._first_outside(*checked, PREFERRED_SLACK)
+            if rejected is None:
+                if failure is not None:
+                    raise failure
+                break
+            cycle = first + rejected
+            trajectory = self._scratch[cycle]
+            self._solve(trajectory, rows[rejected][0], goals[cycle], stream[cycle], first_attempt=1)
+            end = trajectory.at_time(self._cycle_end)
+            first = cycle + 1
+        q, v, a = end
         return ServoState(q=np.array(q), v=np.array(v), a=np.array(a), command=targets[-1].copy())
 
-    def _set_current(self, q, v, a) -> None:
-        self._input.current_position = q
-        self._input.current_velocity = v
-        self._input.current_acceleration = a
-        self._start = np.asarray(q, dtype=np.float64)
-        self._start_speed = np.abs(np.asarray(v, dtype=np.float64))
+    def _calculate(self, trajectory: Trajectory, target: list[float]) -> None:
+        """Fill `trajectory` from the current input parameters, or raise TrajectoryError."""
+        result = self._otg.calculate(self._input, trajectory)
+        if result not in (Result.Working, Result.Finished):
+            raise TrajectoryError(
+                f"Ruckig returned {result} for target {target} from q {list(self._input.current_position)}"
+            )
 
-    def _solve(self, trajectory: Trajectory, target: np.ndarray, stream_velocity: np.ndarray) -> None:
-        """Fill `trajectory` with the cycle's Ruckig trajectory from the current input state,
-        checked against the limits: toward the target at its stream velocity, time-synchronized;
-        if that leaves the limits, at rest; if that still does (a synchronized degree of freedom
-        slowed down to the others' duration can wander past a target at a limit), at rest with
-        every degree of freedom time-optimal on its own. Each attempt must keep PREFERRED_SLACK;
-        the last is also taken within POSITION_SLACK (Ruckig's round-off at a limit)."""
+    @staticmethod
+    def _ends(start: tuple, trajectory: Trajectory) -> tuple[tuple, float]:
+        """(start (q, v, a), end (q, v) at the trajectory's duration, duration): what
+        `position_range_bound` needs."""
+        duration = trajectory.duration
+        q, v, _ = trajectory.at_time(duration)
+        return start, (q, v), duration
+
+    def _solve(
+        self,
+        trajectory: Trajectory,
+        start: tuple,
+        target: list[float],
+        stream_velocity: list[float],
+        *,
+        first_attempt: int = 0,
+    ) -> None:
+        """Fill `trajectory` with the cycle's Ruckig trajectory from `start` (q, v, a), checked
+        against the limits: toward the target at its stream velocity, time-synchronized; if that
+        leaves the limits, at rest; if that still does (a synchronized degree of freedom slowed
+        down to the others' duration can wander past a target at a limit), at rest with every
+        degree of freedom time-optimal on its own. Each attempt must keep PREFERRED_SLACK; the
+        last is also taken within POSITION_SLACK (Ruckig's round-off at a limit). The attempts
+        before `first_attempt` are skipped (the caller found the first one outside)."""
         inp = self._input
+        inp.current_position, inp.current_velocity, inp.current_acceleration = start
         inp.target_position = target
         attempts = (
             (stream_velocity, Synchronization.Time),
             (self._zeros, Synchronization.Time),
             (self._zeros, Synchronization.No),
         )
-        for target_velocity, synchronization in attempts:
+        for target_velocity, synchronization in attempts[first_attempt:]:
             inp.target_velocity = target_velocity
             inp.synchronization = synchronization
-            result = self._otg.calculate(inp, trajectory)
-            if result not in (Result.Working, Result.Finished):
-                raise TrajectoryError(
-                    f"Ruckig returned {result} for target {target.tolist()} from q {list(inp.current_position)}"
-                )
-            if self._within_limits(trajectory, PREFERRED_SLACK):
+            self._calculate(trajectory, target)
+            checked = self._exact_ranges([trajectory], [self._ends(start, trajectory)])
+            if self._first_outside(*checked, PREFERRED_SLACK) is None:
                 return
-        if self._within_limits(trajectory, POSITION_SLACK):  # at rest, unsynchronized: round-off only
+        if self._first_outside(*checked, POSITION_SLACK) is None:  # at rest, unsynchronized: round-off only
             return
         raise TrajectoryError(
-            f"no trajectory to target {target.tolist()} from q {list(inp.current_position)}, "
+            f"no trajectory to target {target} from q {list(inp.current_position)}, "
             f"v {list(inp.current_velocity)} stays inside the position limits"
         )
 
-    def _within_limits(self, trajectory: Trajectory, slack: float) -> bool:
-        """Whether the whole trajectory stays inside the position limits (with `slack`, rad or m).
+    def _exact_ranges(
+        self, trajectories: list[Trajectory], ends: list[tuple]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The exact position ranges of the degrees of freedom that could reach a limit.
 
-        Over a trajectory of duration D from velocity v0, |a| <= a_max and |v| <= v_max give
-        |v(t)| <= V = min(v_max, |v0| + a_max D), so every position lies within V D of the start.
-        Degrees of freedom farther than that from their limits cannot reach them; the others are
-        checked with the exact range of their jerk profiles."""
-        duration = trajectory.duration
-        reach = np.minimum(self._v_max, self._start_speed + self._a_max * duration) * duration
-        near = (self._start - reach < self._q_min) | (self._start + reach > self._q_max)
-        if not near.any():
-            return True
-        dofs = np.flatnonzero(near)
-        low, high = trajectory_position_range(trajectory, dofs)
-        return bool(
-            np.all(low >= self._q_min[dofs] - slack) and np.all(high <= self._q_max[dofs] + slack)
-        )
+        `position_range_bound` decides from each trajectory's two end states (`ends`, one per
+        trajectory, from `_ends`) which degrees of freedom could; only those get the exact range
+        of their jerk profiles, all in one computation (every one of them when `exact_everywhere`).
+
+        Returns:
+            cycles, dofs: (m,) the index in `trajectories` and the degree of freedom of each one
+                checked, in order of trajectory, then degree of freedom.
+            low, high: (m,) their exact ranges.
+        """
+        if self._exact_everywhere:
+            near = np.ones((len(ends), self.n), dtype=bool)
+        else:
+            states = np.array([(*start, *end) for start, end, _ in ends])  # (len(ends), 5, n)
+            durations = np.array([duration for _, _, duration in ends])[:, None]
+            low, high = position_range_bound(*states.transpose(1, 0, 2), durations, self._a_max)
+            near = ~((low >= self._q_min) & (high <= self._q_max))
+        cycles, dofs = np.nonzero(near)
+        if cycles.size == 0:
+            return cycles, dofs, np.empty(0), np.empty(0)
+        groups: dict[int, list[int]] = {}
+        for cycle, dof in zip(cycles.tolist(), dofs.tolist()):
+            groups.setdefault(cycle, []).append(dof)
+        selection = [(trajectories[cycle], group) for cycle, group in groups.items()]
+        low, high = phase_position_range(profile_phases(selection))
+        return cycles, dofs, low, high
+
+    def _first_outside(
+        self, cycles: np.ndarray, dofs: np.ndarray, low: np.ndarray, high: np.ndarray, slack: float
+    ) -> int | None:
+        """The first trajectory (index from `_exact_ranges`) whose exact range leaves the position
+        limits by more than `slack` (rad or m), or None when all stay inside."""
+        inside = (low >= self._q_min[dofs] - slack) & (high <= self._q_max[dofs] + slack)
+        if inside.all():
+            return None
+        return int(cycles[np.argmin(inside)])
 
     def setpoints(self, plan: CyclePlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Servo-rate setpoints of one cycle at t = dt, 2 dt, ..., T.
