@@ -187,31 +187,39 @@ def _column_values(column: pa.ChunkedArray, width: int, dtype, where: Path) -> n
 
 
 def _statistics(values: np.ndarray) -> dict[str, list]:
-    """LeRobot's statistics of (T, w) values over the T frames: min, max, mean, std, count [T],
-    and the quantiles q01..q99 (exact; lists of w floats, JSON-ready)."""
-    values = values.astype(np.float64)
+    """LeRobot's statistics of (T, w) values over the T frames: min, max, mean, std (population),
+    count [T], and the quantiles q01..q99 (exact, linear interpolation between order statistics
+    as numpy's default); lists of w floats, JSON-ready."""
+    ordered = np.sort(values.astype(np.float64), axis=0)
+    t = ordered.shape[0]
     stats = {
-        "min": values.min(axis=0).tolist(),
-        "max": values.max(axis=0).tolist(),
-        "mean": values.mean(axis=0).tolist(),
-        "std": values.std(axis=0).tolist(),
-        "count": [int(values.shape[0])],
+        "min": ordered[0].tolist(),
+        "max": ordered[-1].tolist(),
+        "mean": ordered.mean(axis=0).tolist(),
+        "std": ordered.std(axis=0).tolist(),
+        "count": [int(t)],
     }
     for key, q in QUANTILES.items():
-        stats[key] = np.quantile(values, q, axis=0).tolist()
+        position = q * (t - 1)
+        low = int(np.floor(position))
+        high = min(low + 1, t - 1)
+        stats[key] = (ordered[low] + (ordered[high] - ordered[low]) * (position - low)).tolist()
     return stats
 
 
-def _frame_columns(episode: Episode, e: int, start: int, task: int, fps: float) -> dict[str, np.ndarray]:
-    """Every data column of episode e (its first frame is global frame `start`), each (T, w)."""
-    t = episode.length
-    columns = {name: np.asarray(value, dtype=_VECTOR_COLUMNS[name][1]) for name, value in episode.columns().items()}
-    frames = np.arange(t, dtype=np.int64)
+def _frame_columns(episodes: list[Episode], tasks: dict[str, int], fps: float) -> dict[str, np.ndarray]:
+    """Every data column over all frames of `episodes`, each (total frames, w), in dtype."""
+    lengths = [e.length for e in episodes]
+    columns = {
+        name: np.concatenate([e.columns()[name] for e in episodes]).astype(dtype, copy=False)
+        for name, (_, dtype) in _VECTOR_COLUMNS.items()
+    }
+    frames = np.concatenate([np.arange(t, dtype=np.int64) for t in lengths])
     columns["timestamp"] = (frames / fps).astype(np.float32)[:, None]
     columns["frame_index"] = frames[:, None]
-    columns["episode_index"] = np.full((t, 1), e, dtype=np.int64)
-    columns["index"] = (start + frames)[:, None]
-    columns["task_index"] = np.full((t, 1), task, dtype=np.int64)
+    columns["episode_index"] = np.repeat(np.arange(len(episodes), dtype=np.int64), lengths)[:, None]
+    columns["index"] = np.arange(frames.size, dtype=np.int64)[:, None]
+    columns["task_index"] = np.repeat(np.array([tasks[e.instruction] for e in episodes], dtype=np.int64), lengths)[:, None]
     return columns
 
 
@@ -302,30 +310,31 @@ def write_dataset(
                 raise DatasetError(f"episode {e} column {name} has width {value.shape[1]}, expected {widths[name]}")
         tasks.setdefault(episode.instruction, len(tasks))
 
-    tables, records, per_column = [], [], {}
-    start = 0
+    columns = _frame_columns(episodes, tasks, fps)
+    table = pa.table({name: _column_array(value, _dtype(name)) for name, value in columns.items()})
+    row_bytes = sum(value.shape[1] * value.dtype.itemsize for value in columns.values())
+    ends = np.cumsum([e.length for e in episodes])
+    records = []
     for e, episode in enumerate(episodes):
-        columns = _frame_columns(episode, e, start, tasks[episode.instruction], fps)
-        tables.append(pa.table({name: _column_array(value, _dtype(name)) for name, value in columns.items()}))
+        start, end = int(ends[e]) - episode.length, int(ends[e])
         record = {
             "episode_index": e,
             "tasks": [episode.instruction],
             "length": episode.length,
             "dataset_from_index": start,
-            "dataset_to_index": start + episode.length,
+            "dataset_to_index": end,
             "success": bool(episode.success),
             "seed": int(episode.seed),
             "labelled_from": int(episode.labelled_from),
         }
         for name, value in columns.items():
-            per_column.setdefault(name, []).append(value)
-            for key, stat in _statistics(value).items():
+            for key, stat in _statistics(value[start:end]).items():
                 record[f"stats/{name}/{key}"] = stat
         records.append(record)
-        start += episode.length
 
     limit = data_files_size_in_mb * 1024**2
-    for record, (chunk, file) in zip(records, _file_indices([t.nbytes for t in tables], limit, chunks_size)):
+    data_where = _file_indices([e.length * row_bytes for e in episodes], limit, chunks_size)
+    for record, (chunk, file) in zip(records, data_where):
         record["data/chunk_index"], record["data/file_index"] = chunk, file
     meta_table = pa.Table.from_pylist(records)
     row_size = meta_table.nbytes / len(records)
@@ -335,13 +344,13 @@ def write_dataset(
 
     features = {
         name: {"dtype": np.dtype(_dtype(name)).name, "shape": [widths.get(name, 1)], "names": names.get(name)}
-        for name in tables[0].column_names
+        for name in table.column_names
     }
     info = {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": robot,
         "total_episodes": len(episodes),
-        "total_frames": start,
+        "total_frames": table.num_rows,
         "total_tasks": len(tasks),
         "chunks_size": chunks_size,
         "data_files_size_in_mb": data_files_size_in_mb,
@@ -352,14 +361,15 @@ def write_dataset(
         "video_path": None,
         "features": features,
     }
-    stats = {name: _statistics(np.concatenate(values)) for name, values in per_column.items()}
+    stats = {name: _statistics(value) for name, value in columns.items()}
     task_table = pa.table({"task_index": pa.array(list(tasks.values()), pa.int64()), "task": pa.array(list(tasks))})
     task_table = task_table.replace_schema_metadata({b"pandas": json.dumps(_TASKS_PANDAS_METADATA).encode()})
 
     staging = root.parent / f".{root.name}.writing-{os.getpid()}"
     if staging.exists():
         shutil.rmtree(staging)
-    _write_grouped(staging, DATA_PATH, tables, [(r["data/chunk_index"], r["data/file_index"]) for r in records])
+    episode_tables = [table.slice(r["dataset_from_index"], r["length"]) for r in records]
+    _write_grouped(staging, DATA_PATH, episode_tables, data_where)
     for chunk, file in sorted(set(meta_where)):
         rows = [i for i, w in enumerate(meta_where) if w == (chunk, file)]
         _write_grouped(staging, EPISODES_PATH, [meta_table.take(rows)], [(chunk, file)])
@@ -522,25 +532,25 @@ def _load_v3(root: Path, info: dict, episodes: Sequence[int] | None) -> tuple[li
         absent = [c for c in widths if c not in table.column_names]
         if absent:
             raise DatasetError(f"{path}: missing columns {absent}")
-        episode_column = table.column("episode_index").to_numpy()
-        for e in members:
-            record = records[e]
-            rows = table.take(pa.array(np.flatnonzero(episode_column == e)))
-            index = rows.column("index").to_numpy()
-            frames = rows.column("frame_index").to_numpy()
+        arrays = {name: _column_values(table.column(name), widths[name], _dtype(name), path) for name in widths}
+        episode_column = arrays["episode_index"][:, 0]
+        by_episode = np.argsort(episode_column, kind="stable")
+        bounds = np.searchsorted(episode_column[by_episode], [members, np.add(members, 1)])
+        for e, low, high in zip(members, *bounds):
+            record, rows = records[e], by_episode[low:high]
+            index, frames = arrays["index"][rows, 0], arrays["frame_index"][rows, 0]
             span = np.arange(record["dataset_from_index"], record["dataset_to_index"])
-            if rows.num_rows != record["length"] or not np.array_equal(index, span) or not np.array_equal(
-                frames, np.arange(rows.num_rows)
+            if rows.size != record["length"] or not np.array_equal(index, span) or not np.array_equal(
+                frames, np.arange(rows.size)
             ):
                 raise DatasetError(
-                    f"{path}: episode {e} has {rows.num_rows} frames (index {index[:1]}..), expected "
+                    f"{path}: episode {e} has {rows.size} frames (index {index[:1]}..), expected "
                     f"{record['length']} with index {record['dataset_from_index']}..{record['dataset_to_index'] - 1}"
                 )
-            task = int(rows.column("task_index")[0].as_py())
+            task = int(arrays["task_index"][rows[0], 0]) if rows.size else -1
             if not 0 <= task < len(tasks) or tasks[task] != record["tasks"][0]:
                 raise DatasetError(f"{path}: episode {e} has task_index {task}, not that of {record['tasks'][0]!r}")
-            columns = {name: _column_values(rows.column(name), widths[name], dtype, path)
-                       for name, (_, dtype) in _VECTOR_COLUMNS.items()}  # fmt: skip
+            columns = {name: arrays[name][rows] for name in _VECTOR_COLUMNS}
             loaded[e] = _episode(record["tasks"][0], columns, record["success"], record["seed"],
                                  record.get("labelled_from", 0))  # fmt: skip
     return [loaded[e] for e in chosen], chosen
