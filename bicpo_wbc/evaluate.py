@@ -17,7 +17,7 @@ to it. `--robot`, `--bundles`, `--aloha-bundles`, `--episodes` and `--tables 1,4
 of the Euler steps its config names; `--workers 2` runs the episodes in two processes.
 
 Parallel episodes: with `workers` > 1 every episode of every row is one job for a pool of
-spawned processes, each with torch on one thread; a job is a picklable `_EpisodeJob` and its
+worker processes (`_worker_context`), each with torch on one thread; a job is a picklable `_EpisodeJob` and its
 result depends on nothing but the job (the scene is reset from the episode's seed, the policy
 source and the delay schedule get generators of their own), so the results, put back in episode
 order, are those of `workers=1`, number for number.
@@ -201,7 +201,7 @@ def evaluate_settings(
         seed: seed of the episode set.
         progress: show a progress bar over all episodes.
         workers: 1 runs the episodes one after another in this process (torch on one thread
-            meanwhile); more runs them in that many spawned processes (torch on one thread
+            meanwhile); more runs them in that many worker processes (torch on one thread
             each), with the same results.
         max_seconds: simulated time each instruction gets, s (default POLICY_SECONDS[robot]).
 
@@ -227,8 +227,7 @@ def evaluate_settings(
             finally:
                 _workbench.cache_clear()
     else:
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context, initializer=single_threaded) as pool:
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=_worker_context(), initializer=single_threaded) as pool:
             outcomes = list(bar(pool.map(_run_job, jobs)))
     results = []
     for j, setting in enumerate(settings):
@@ -242,6 +241,18 @@ def evaluate_settings(
             result.policy_errors += [e.detail for e in episode.log.events if e.kind == "source_error"]
         results.append(result)
     return results
+
+
+def _worker_context() -> multiprocessing.context.BaseContext:
+    """How worker processes start: forked from a fresh server process that imported this module
+    once ("forkserver"; each worker then starts without importing torch, MuJoCo and Pinocchio
+    again), or "spawn" where the platform has no forkserver. Neither forks this process, whose
+    torch may already run threads."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload([__name__])
+    return context
 
 
 @functools.lru_cache(maxsize=4)
