@@ -98,16 +98,17 @@ class HandoffRollout:
             raise RolloutError(f"outgoing commands have shape {commands.shape}, expected (k, {self.n})")
         if commands.shape[0] < 1:
             raise RolloutError("k = 0: the rollout needs at least one outgoing command")
+        inside = (commands >= self._q_min) & (commands <= self._q_max)
+        if inside.all():  # NaN is never inside: finite too
+            return commands
         finite = np.isfinite(commands)
         if not finite.all():
             raise RolloutError(f"outgoing commands {np.flatnonzero(~finite.all(axis=1)).tolist()} contain non-finite values")
-        inside = (commands >= self._q_min) & (commands <= self._q_max)
-        if not inside.all():
-            j = int(np.flatnonzero(~inside.all(axis=1))[0])
-            try:
-                self.timing.check_target(commands[j], name=f"outgoing command {j}")
-            except ValueError as exc:
-                raise RolloutError(str(exc)) from exc
+        j = int(np.flatnonzero(~inside.all(axis=1))[0])
+        try:
+            self.timing.check_target(commands[j], name=f"outgoing command {j}")
+        except ValueError as exc:
+            raise RolloutError(str(exc)) from exc
         return commands
 
     def _check_state(self, state: ServoState) -> None:
