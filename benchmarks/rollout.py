@@ -3,7 +3,7 @@
     python benchmarks/rollout.py [--requests 20] [--repeats 30] [--k 5] [--baseline 4a3271e]
 
 Per robot and command stream, over `requests` requests, each timed `repeats` times with the
-variants interleaved (the machine may be shared), the mean of the per-request median times of:
+variants interleaved (the machine may be shared), the mean of the per-request median CPU times of:
 
 - rollout: `HandoffRollout.roll` (k cycles of Ruckig planning, their limit check, FK at the
   handoff), the range bound deciding which degrees of freedom get the exact range;
@@ -90,9 +90,10 @@ def request(robot, stream: str, k: int, rng: np.random.Generator) -> tuple[Servo
 
 
 def timed(fn) -> float:
-    start = time.perf_counter()
+    """CPU time of one call of `fn()`, s: on a shared machine, waiting for a core does not count."""
+    start = time.process_time()
     fn()
-    return time.perf_counter() - start
+    return time.process_time() - start
 
 
 def main() -> None:

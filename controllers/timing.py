@@ -28,6 +28,8 @@ from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
 _BOUND_SLACK = 1e-6
+#: `JointTiming._exact_ranges` when no degree of freedom needs the exact range.
+_NONE_CHECKED = (np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty(0), np.empty(0))
 #: Slack on position limits (rad or m) that a trajectory must keep to be taken before the next,
 #: more cautious attempt is tried; the last attempt is taken within POSITION_SLACK.
 PREFERRED_SLACK = 1e-9
@@ -110,8 +112,11 @@ class JointTiming:
         self._input.target_acceleration = np.zeros(self.n)
         self._cycle_end = spec.servo_steps_per_cycle * spec.servo_period
         self._exact_everywhere = exact_everywhere
-        self._rate_bounds = np.stack([self._v_max, self._a_max]) * (1 + _BOUND_SLACK)
+        rate_bounds = np.stack([self._v_max, self._a_max]) * (1 + _BOUND_SLACK)
         self._q_low, self._q_high = self._q_min - POSITION_SLACK, self._q_max + POSITION_SLACK
+        largest = np.full(self.n, np.finfo(np.float64).max)
+        self._state_low = np.stack([self._q_low, -rate_bounds[0], -rate_bounds[1], -largest])
+        self._state_high = np.stack([self._q_high, rate_bounds[0], rate_bounds[1], largest])
         self._zeros = [0.0] * self.n
         self._scratch: list[Trajectory] = []  # one per cycle of run_checked
         # Constants of the braking-speed bound in stream_velocity.
@@ -140,6 +145,14 @@ class JointTiming:
 
     def check_state(self, state: ServoState) -> None:
         """Raise InvalidStateError unless the state is finite, of shape (n,), within limits."""
+        try:
+            stacked = np.array([state.q, state.v, state.a, state.command], dtype=np.float64)
+        except (TypeError, ValueError):  # ragged fields: named below
+            stacked = None
+        if stacked is not None and stacked.shape == (4, self.n):
+            # one comparison for all four fields (NaN fails it): the common, valid case
+            if ((stacked >= self._state_low) & (stacked <= self._state_high)).all():
+                return
         fields = ("q", "v", "a", "command")
         values = [np.asarray(getattr(state, field)) for field in fields]
         for field, value in zip(fields, values):
@@ -149,7 +162,7 @@ class JointTiming:
         if not np.isfinite(stacked).all():
             field = fields[int(np.flatnonzero(~np.isfinite(stacked).all(axis=1))[0])]
             raise InvalidStateError(f"state.{field} is non-finite at channels {self._names(~np.isfinite(getattr(state, field)))}")
-        over = np.abs(stacked[1:3]) > self._rate_bounds
+        over = np.abs(stacked[1:3]) > self._state_high[1:3]
         if over.any():
             row = int(np.argmax(over.any(axis=1)))
             raise InvalidStateError(f"state.{'va'[row]} exceeds its limit at channels {self._names(over[row])}")
@@ -199,7 +212,7 @@ class JointTiming:
         planned again with the more cautious attempts of `_solve`, and the cycles after it again
         from its new end state. Every cycle so gets the plan that cycle-by-cycle planning gives.
         """
-        previous = np.vstack([state.command[None, :], targets[:-1]])
+        previous = np.concatenate((state.command[None, :], targets[:-1]))
         stream = self.stream_velocity(previous, targets).tolist()
         goals = targets.tolist()
         k = len(goals)
@@ -209,7 +222,7 @@ class JointTiming:
         end = tuple(np.asarray(x, dtype=np.float64).tolist() for x in (state.q, state.v, state.a))
         first = 0
         while first < k:
-            rows, failure = [], None
+            starts, ends, durations, failure = [], [], [], None
             inp.synchronization = Synchronization.Time
             for i in range(first, k):
                 trajectory = self._scratch[i]
@@ -221,9 +234,10 @@ class JointTiming:
                 except TrajectoryError as error:  # raised below unless an earlier cycle is replanned
                     failure = error
                     break
-                rows.append(self._ends(end, trajectory))
+                starts.append(end)
+                durations.append(self._add_ends(ends, end, trajectory))
                 end = trajectory.at_time(self._cycle_end)
-            checked = self._exact_ranges(self._scratch[first:], rows)
+            checked = self._exact_ranges(self._scratch[first:], ends, durations)
             rejected = self._first_outside(*checked, PREFERRED_SLACK)
             if rejected is None:
                 if failure is not None:
@@ -231,7 +245,7 @@ class JointTiming:
                 break
             cycle = first + rejected
             trajectory = self._scratch[cycle]
-            self._solve(trajectory, rows[rejected][0], goals[cycle], stream[cycle], first_attempt=1)
+            self._solve(trajectory, starts[rejected], goals[cycle], stream[cycle], first_attempt=1)
             end = trajectory.at_time(self._cycle_end)
             first = cycle + 1
         q, v, a = end
@@ -246,12 +260,17 @@ class JointTiming:
             )
 
     @staticmethod
-    def _ends(start: tuple, trajectory: Trajectory) -> tuple[tuple, float]:
-        """(start (q, v, a), end (q, v) at the trajectory's duration, duration): what
-        `position_range_bound` needs."""
+    def _add_ends(ends: list[float], start: tuple, trajectory: Trajectory) -> float:
+        """Append to `ends` what `position_range_bound` needs of a trajectory from `start`
+        (q, v, a): q, v, a there and q, v at its end, 5 n numbers; return its duration (s)."""
         duration = trajectory.duration
         q, v, _ = trajectory.at_time(duration)
-        return start, (q, v), duration
+        ends += start[0]
+        ends += start[1]
+        ends += start[2]
+        ends += q
+        ends += v
+        return duration
 
     def _solve(
         self,
@@ -281,7 +300,9 @@ class JointTiming:
             inp.target_velocity = target_velocity
             inp.synchronization = synchronization
             self._calculate(trajectory, target)
-            checked = self._exact_ranges([trajectory], [self._ends(start, trajectory)])
+            ends: list[float] = []
+            duration = self._add_ends(ends, start, trajectory)
+            checked = self._exact_ranges([trajectory], ends, [duration])
             if self._first_outside(*checked, PREFERRED_SLACK) is None:
                 return
         if self._first_outside(*checked, POSITION_SLACK) is None:  # at rest, unsynchronized: round-off only
@@ -292,13 +313,14 @@ class JointTiming:
         )
 
     def _exact_ranges(
-        self, trajectories: list[Trajectory], ends: list[tuple]
+        self, trajectories: list[Trajectory], ends: list[float], durations: list[float]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The exact position ranges of the degrees of freedom that could reach a limit.
 
-        `position_range_bound` decides from each trajectory's two end states (`ends`, one per
-        trajectory, from `_ends`) which degrees of freedom could; only those get the exact range
-        of their jerk profiles, all in one computation (every one of them when `exact_everywhere`).
+        `position_range_bound` decides from the trajectories' end states (`ends`, from
+        `_add_ends`, for the first len(durations) trajectories) which degrees of freedom could;
+        only those get the exact range of their jerk profiles, all in one computation (every one
+        of them when `exact_everywhere`).
 
         Returns:
             cycles, dofs: (m,) the index in `trajectories` and the degree of freedom of each one
@@ -306,15 +328,15 @@ class JointTiming:
             low, high: (m,) their exact ranges.
         """
         if self._exact_everywhere:
-            near = np.ones((len(ends), self.n), dtype=bool)
+            near = np.ones((len(durations), self.n), dtype=bool)
         else:
-            states = np.array([(*start, *end) for start, end, _ in ends])  # (len(ends), 5, n)
-            durations = np.array([duration for _, _, duration in ends])[:, None]
-            low, high = position_range_bound(*states.transpose(1, 0, 2), durations, self._a_max)
-            near = ~((low >= self._q_min) & (high <= self._q_max))
+            states = np.array(ends).reshape(len(durations), 5, self.n).transpose(1, 0, 2)
+            low, high = position_range_bound(*states, np.array(durations)[:, None], self._a_max)
+            near = (low >= self._q_min) & (high <= self._q_max)
+            if near.all():
+                return _NONE_CHECKED
+            near = ~near
         cycles, dofs = np.nonzero(near)
-        if cycles.size == 0:
-            return cycles, dofs, np.empty(0), np.empty(0)
         groups: dict[int, list[int]] = {}
         for cycle, dof in zip(cycles.tolist(), dofs.tolist()):
             groups.setdefault(cycle, []).append(dof)
@@ -327,6 +349,8 @@ class JointTiming:
     ) -> int | None:
         """The first trajectory (index from `_exact_ranges`) whose exact range leaves the position
         limits by more than `slack` (rad or m), or None when all stay inside."""
+        if not dofs.size:
+            return None
         inside = (low >= self._q_min[dofs] - slack) & (high <= self._q_max[dofs] + slack)
         if inside.all():
             return None
