@@ -365,7 +365,7 @@ def write_dataset(
     task_table = pa.table({"task_index": pa.array(list(tasks.values()), pa.int64()), "task": pa.array(list(tasks))})
     task_table = task_table.replace_schema_metadata({b"pandas": json.dumps(_TASKS_PANDAS_METADATA).encode()})
 
-    staging = root.parent / f".{root.name}.writing-{os.getpid()}"
+    staging = root.parent / f".{root.name}.writing"  # a crashed write's leftovers go too
     if staging.exists():
         shutil.rmtree(staging)
     episode_tables = [table.slice(r["dataset_from_index"], r["length"]) for r in records]

@@ -144,6 +144,15 @@ def test_datasets_in_the_earlier_layout_still_load_and_rewrite_as_v3(tmp_path, c
                 np.testing.assert_array_equal(loaded.columns()[name], value)
 
 
+def test_feature_names_are_declared_and_checked(tmp_path):
+    labels = ["joint1", "joint2", "finger"]
+    root = write_dataset(tmp_path / "ds", [make_synthetic_episode(0)], robot="panda", fps=20.0, names={"action": labels})
+    features = json.loads((root / "meta" / "info.json").read_text())["features"]
+    assert features["action"]["names"] == labels and features["servo.q"]["names"] is None
+    with pytest.raises(DatasetError, match="names for 'servo.q': 2 labels"):
+        write_dataset(tmp_path / "bad", [make_synthetic_episode(0)], robot="panda", fps=20.0, names={"servo.q": labels[:2]})
+
+
 def test_statistics_are_computed_over_every_frame(tmp_path):
     episodes = [make_synthetic_episode(s) for s in range(3)]
     dataset = load_dataset(write_dataset(tmp_path / "ds", episodes, robot="panda", fps=20.0))
@@ -213,7 +222,7 @@ def test_a_rewrite_leaves_no_file_of_the_earlier_dataset_behind(tmp_path):
     write_dataset(root, [make_synthetic_episode(7)], robot="panda", fps=20.0)
     assert [p.relative_to(root).as_posix() for p in sorted(root.glob("**/*.parquet"))] == [
         "data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet", "meta/tasks.parquet"]  # fmt: skip
-    assert (root / "README.md").read_text() == "kept" and not list(tmp_path.glob(".ds.writing-*"))
+    assert (root / "README.md").read_text() == "kept" and not (tmp_path / ".ds.writing").exists()
     assert [e.seed for e in load_dataset(root).episodes] == [7]
 
 
