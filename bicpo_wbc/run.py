@@ -52,9 +52,13 @@ def available_robots() -> tuple[str, ...]:
 
 
 def default_workers() -> int:
-    """--workers when not given: two processes where two cores are available to this one, else one."""
+    """--workers when not given: 2 where this process may use two cores and the 1-minute load
+    average leaves one of them free, else 1. On a machine busy with other jobs a second worker
+    gets no more CPU time (the scheduler shares it among sessions, not processes) and only adds
+    its start-up (docs/BENCHMARKS.md); the numbers are the same either way."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return min(2, cores)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    return 2 if cores >= 2 and load <= cores - 1 else 1
 
 
 def parse_delay(text: str) -> str:
@@ -92,7 +96,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--workers", default=str(default_workers()),
         help="processes that run the episodes, torch on one thread each; the numbers do not depend on it "
-        f"(default {default_workers()}: two where two cores are available)",
+        f"(default {default_workers()} now: 2 where a second core is free, else 1)",
     )  # fmt: skip
     parser.add_argument("--render", action="store_true", help="also write a GIF of the first episode")
     parser.add_argument(

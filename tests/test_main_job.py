@@ -71,6 +71,15 @@ def test_a_missing_checkpoint_names_the_file(tmp_path, monkeypatch, capsys):
     assert err.startswith("error: ") and "bundle.json: missing" in err and str(tmp_path) in err
 
 
+@pytest.mark.parametrize(("cores", "load", "expected"), [(2, 0.3, 2), (2, 1.0, 2), (2, 1.4, 1), (1, 0.0, 1), (16, 3.0, 2)])
+def test_the_default_workers_use_a_second_core_only_where_one_is_free(monkeypatch, cores, load, expected):
+    import bicpo_wbc.run as run
+
+    monkeypatch.setattr(run.os, "sched_getaffinity", lambda pid: set(range(cores)), raising=False)
+    monkeypatch.setattr(run.os, "getloadavg", lambda: (load, load, load), raising=False)
+    assert run.default_workers() == expected
+
+
 def test_delay_values():
     assert parse_delay("4") == "4"
     assert parse_delay("3, 4,5") == "3,4,5"
@@ -129,7 +138,7 @@ def test_the_main_job_runs_on_the_shipped_panda_policies(tmp_path, capsys):
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        assert main(["--robot", "panda", "--episodes", "1", "--out", str(tmp_path)]) == 0
+        assert main(["--robot", "panda", "--episodes", "1", "--workers", "2", "--out", str(tmp_path)]) == 0
         assert torch.get_num_threads() == 1  # results must not depend on the machine's core count
     finally:
         torch.set_num_threads(threads)
