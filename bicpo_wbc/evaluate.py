@@ -227,8 +227,11 @@ def evaluate_settings(
             finally:
                 _workbench.cache_clear()
     else:
-        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=_worker_context(), initializer=single_threaded) as pool:
+        pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=_worker_context(), initializer=single_threaded)
+        try:
             outcomes = list(bar(pool.map(_run_job, jobs)))
+        finally:  # an episode that raised cancels the episodes not yet started
+            pool.shutdown(cancel_futures=True)
     results = []
     for j, setting in enumerate(settings):
         result = MethodResult(setting.method.name, setting.delay)

@@ -74,3 +74,11 @@ def test_an_unknown_merge_is_refused_before_any_episode():
     method = Method("BICPO-VLA", shipped_bundles("panda") / "bicpo", merge="average")
     with pytest.raises(EvaluationError, match="unknown merge 'average'"):
         evaluate_settings([Setting(method)], "panda", episodes=1, workers=2)
+
+
+def test_an_episode_that_raises_in_a_worker_raises_here():
+    from bicpo_wbc.episodes import EpisodeError
+
+    method = Method("BICPO-VLA", shipped_bundles("panda") / "bicpo")
+    with pytest.raises(EpisodeError, match="max_seconds must be > 0, got 0.0"):
+        evaluate_settings([Setting(method)], "panda", episodes=2, progress=False, workers=2, max_seconds=0.0)
