@@ -86,6 +86,20 @@ def test_haar_reconstruction_is_exact_in_float32(horizon):
     assert not any(name == "matrix" for name in transform.state_dict())  # fixed, not checkpointed
 
 
+@pytest.mark.parametrize("horizon", [2, 16, 64])
+@pytest.mark.parametrize("transform_type", [HaarTransform, TimeSplit])
+def test_chunk_transforms_are_exact_in_float64(horizon, transform_type):
+    transform = transform_type(horizon)
+    a = 10 * torch.randn(5, horizon, 7, generator=gen(), dtype=torch.float64)
+    c, d = transform(a)
+    assert c.dtype == d.dtype == torch.float64
+    assert (transform.inverse(c, d) - a).abs().max() <= 1e-14 * a.abs().max()
+    transform.double()  # a float64 model keeps the exact matrix, not the float32 one cast up
+    assert (transform.inverse(*transform(a)) - a).abs().max() <= 1e-14 * a.abs().max()
+    if transform_type is HaarTransform:
+        torch.testing.assert_close(c, (a[:, 0::2] + a[:, 1::2]) / math.sqrt(2), rtol=0, atol=1e-13)
+
+
 @pytest.mark.parametrize("horizon", [0, 1, 7])
 def test_odd_horizon_raises(horizon):
     with pytest.raises(ValueError, match=f"horizon={horizon}"):
@@ -154,8 +168,9 @@ def test_sampling_steps_integrate_both_stages_along_the_flow_path(monkeypatch):
     g = model.generator
     scaffold, residual, eps_c, eps_d = torch.randn(4, 2, 4, 3, generator=gen(5))
     seen = []
-    monkeypatch.setattr(g, "scaffold_velocity", lambda x, tau, cond: eps_c - scaffold)
-    monkeypatch.setattr(g, "residual_velocity", lambda c, x, tau, cond: seen.append((c, tau)) or eps_d - residual)
+    monkeypatch.setattr(g, "expert_inputs", lambda tau, cond: None)
+    monkeypatch.setattr(g, "scaffold_velocity", lambda x, tau, cond, inputs: eps_c - scaffold)
+    monkeypatch.setattr(g, "residual_velocity", lambda c, x, tau, cond, inputs: seen.append((c, tau)) or eps_d - residual)
     c, d = g.generate(eps_c, eps_d, None, 5)
     torch.testing.assert_close(c, scaffold)
     torch.testing.assert_close(d, residual)
@@ -471,3 +486,46 @@ def test_image_tokenizer_makes_a_grid_of_tokens():
     assert tokenizer(torch.rand(2, 3, 64, 64)).shape == (2, 16, 16)
     with pytest.raises(EncoderError, match=r"\(2, 3, 32, 32\)"):
         tokenizer(torch.rand(2, 3, 32, 32))
+
+
+# ------------------------------------------------------------------------------ the Mamba block
+
+
+def _scan_by_steps(x, dt, b, c, a):
+    """The selective scan written as its recurrence, one step at a time (autograd through it)."""
+    h, ys = x.new_zeros(x.shape[0], x.shape[-1], b.shape[-1]), []
+    for t in range(x.shape[1]):
+        h = torch.exp(dt[:, t, :, None] * a) * h + (dt[:, t, :, None] * b[:, t, None, :]) * x[:, t, :, None]
+        ys.append((h * c[:, t, None, :]).sum(-1))
+    return torch.stack(ys, 1)
+
+
+def test_the_selective_scan_and_its_backward_follow_the_recurrence():
+    from policies.bicpo_vla.mamba import selective_scan
+
+    g = gen(3)
+    B, T, D, N = 3, 5, 6, 4
+    inputs = [torch.randn(B, T, D, generator=g), torch.rand(B, T, D, generator=g), torch.randn(B, T, N, generator=g),
+              torch.randn(B, T, N, generator=g), -torch.rand(D, N, generator=g)]  # fmt: skip
+    inputs = [x.double().requires_grad_() for x in inputs]
+    inputs[1].data[:, :2] = 0.0  # dt = 0: padded steps carry the state over
+    assert torch.autograd.gradcheck(selective_scan, inputs)
+    weights = torch.randn(B, T, D, generator=g, dtype=torch.float64)
+    y, y_ref = selective_scan(*inputs), _scan_by_steps(*inputs)
+    torch.testing.assert_close(y, y_ref, rtol=1e-12, atol=1e-12)
+    grads = torch.autograd.grad((y * weights).sum(), inputs)
+    for got, want in zip(grads, torch.autograd.grad((y_ref * weights).sum(), inputs)):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_the_mamba_block_convolves_causally_with_its_conv_weights():
+    from policies.bicpo_vla.mamba import MambaBlock
+
+    torch.manual_seed(0)
+    block = MambaBlock(16, d_state=4, expand=2, d_conv=4).double()
+    x = torch.randn(3, 6, 32, dtype=torch.float64)
+    reference = block.conv(x.transpose(1, 2))[..., :6].transpose(1, 2)  # padded both sides, look-ahead dropped
+    torch.testing.assert_close(block._causal_conv(x), reference, rtol=1e-12, atol=1e-12)
+    changed = x.clone()
+    changed[:, 4:] += 1.0
+    assert torch.equal(block._causal_conv(changed)[:, :4], block._causal_conv(x)[:, :4])  # no look-ahead
