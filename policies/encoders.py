@@ -127,22 +127,31 @@ class MaskedAttention(nn.Module):
         self.kv = nn.Linear(d_kv, 2 * d_model)
         self.out = nn.Linear(d_model, d_model)
 
-    def _heads(self, query: torch.Tensor, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Projected queries, keys and values, split into heads: (B, heads, Q or K, d / heads)."""
-        b, d = query.shape[0], query.shape[2]
-        split = lambda x: x.view(b, x.shape[1], self.n_heads, d // self.n_heads).transpose(1, 2)  # noqa: E731
+    def _split(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, S, d) -> (B, heads, S, d / heads)."""
+        return x.view(x.shape[0], x.shape[1], self.n_heads, -1).transpose(1, 2)
+
+    def keys_values(self, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Projected keys and values (B, heads, K, d / heads) of keys (B, K, d_kv), for `attend`
+        (computed once where the same keys serve several queries)."""
         k, v = self.kv(keys).chunk(2, dim=-1)
-        return split(self.q(query)), split(k), split(v)
+        return self._split(k), self._split(v)
 
     def logits(self, query: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
         """Attention logits (B, heads, Q, K) of the same queries and keys, -inf on masked keys."""
-        q, k, _ = self._heads(query, keys)
+        q, (k, _) = self._split(self.q(query)), self.keys_values(keys)
         scores = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])
         return scores.masked_fill(~key_mask[:, None, None, :], float("-inf"))
 
     def forward(self, query: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.attend(query, self.keys_values(keys), key_mask)
+
+    def attend(
+        self, query: torch.Tensor, keys_values: tuple[torch.Tensor, torch.Tensor], key_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Attention of query (B, Q, d) over projected keys and values (`keys_values`)."""
         b, nq, d = query.shape
-        q, k, v = self._heads(query, keys)
+        q, (k, v) = self._split(self.q(query)), keys_values
         if key_mask is None:
             y = F.scaled_dot_product_attention(q, k, v)
         else:
@@ -173,7 +182,8 @@ class LanguageEncoder(nn.Module):
         if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.vocab_size):
             raise EncoderError(f"token ids span [{int(ids.min())}, {int(ids.max())}], vocab_size={self.vocab_size}")
         x = self.embed(ids) + sinusoidal(torch.arange(ids.shape[1], device=ids.device), self.embed.embedding_dim)
-        x = x + self.attn(self.norm1(x), self.norm1(x), mask)
+        h = self.norm1(x)
+        x = x + self.attn(h, h, mask)
         return x + self.mlp(self.norm2(x))
 
 

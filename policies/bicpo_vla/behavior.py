@@ -27,10 +27,9 @@ class InstructionRouter(nn.Module):
 
     def forward(self, visual: torch.Tensor, language: torch.Tensor, language_mask: torch.Tensor) -> torch.Tensor:
         b, t, n, d = visual.shape
-        v = visual.reshape(b * t, n, d)
-        lang = language.repeat_interleave(t, dim=0)
-        mask = language_mask.repeat_interleave(t, dim=0)
-        routed = v + self.attn(self.norm(v), lang, mask)  # eq:visual_query: V~ = V + Attn(LN(V), L_b, L_b; M_l)
+        v = visual.reshape(b, t * n, d)  # the tokens of every step read the same instruction
+        # eq:visual_query: V~ = V + Attn(LN(V), L_b, L_b; M_l)
+        routed = v + self.attn(self.norm(v), language, language_mask)
         return routed.reshape(b, t, n, d)
 
 
@@ -173,10 +172,13 @@ class BehaviorMemory(nn.Module):
     ) -> torch.Tensor:
         """z (B, d), states (B, T, d), history_mask (B, T), fused (B, d) or None -> m_r (B, d)."""
         b = z.shape[0]
-        bank = torch.cat([self.slots.expand(b, -1, -1), states], dim=1)
+        slot_k, slot_v = self.attn.keys_values(self.slots[None])  # the slots' keys are the same for every sample
+        state_k, state_v = self.attn.keys_values(states)
+        expand = lambda x: x.expand(b, -1, -1, -1)  # noqa: E731
+        bank = (torch.cat([expand(slot_k), state_k], 2), torch.cat([expand(slot_v), state_v], 2))
         bank_mask = torch.cat([history_mask.new_ones(b, self.slots.shape[0]), history_mask], dim=1)
         query = z if fused is None else z + fused
-        return self.attn(self.norm(query)[:, None, :], bank, bank_mask)[:, 0]
+        return self.attn.attend(self.norm(query)[:, None, :], bank, bank_mask)[:, 0]
 
 
 class PriorDecoder(nn.Module):

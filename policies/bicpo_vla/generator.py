@@ -16,7 +16,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from policies.bicpo_vla.expert import FlowExpert
+from policies.bicpo_vla.expert import ExpertInputs, FlowExpert
 from policies.flow_matching import euler_sample
 
 
@@ -76,11 +76,18 @@ class OrderedGenerator(nn.Module):
         self.position = nn.Parameter(0.02 * torch.randn(horizon // 2, d_model))
         self.expert = FlowExpert(d_model, n_heads, layers, action_dim)
 
-    def _expert(self, r: torch.Tensor, tau: torch.Tensor, cond: BicpoCondition) -> torch.Tensor:
-        return self.expert(r + self.position, tau, cond.context, cond.context_mask, cond.behavior, cond.memory)
+    def expert_inputs(self, tau: torch.Tensor, cond: BicpoCondition) -> ExpertInputs:
+        """What the expert reads at flow times tau (B,) under cond, shared by both stages."""
+        return self.expert.prepare(tau, cond.context, cond.context_mask, cond.behavior, cond.memory)
 
-    def scaffold_velocity(self, x_c: torch.Tensor, tau: torch.Tensor, cond: BicpoCondition) -> torch.Tensor:
-        """v^_C (B, H/2, d_a) at the noisy scaffold x_c and flow times tau (B,) (eq:coarse_stage)."""
+    def _expert(self, r: torch.Tensor, tau: torch.Tensor, cond: BicpoCondition, inputs: ExpertInputs | None):
+        return self.expert(r + self.position, self.expert_inputs(tau, cond) if inputs is None else inputs)
+
+    def scaffold_velocity(
+        self, x_c: torch.Tensor, tau: torch.Tensor, cond: BicpoCondition, inputs: ExpertInputs | None = None
+    ) -> torch.Tensor:
+        """v^_C (B, H/2, d_a) at the noisy scaffold x_c and flow times tau (B,) (eq:coarse_stage);
+        `inputs`, if given, are `expert_inputs(tau, cond)`."""
         zeros = torch.zeros_like(x_c)
         r_c = (
             self.embed(torch.cat([x_c, zeros], -1))
@@ -88,20 +95,25 @@ class OrderedGenerator(nn.Module):
             + self.W_g(cond.handoff)[:, None]
             + self.e_C
         )  # eq:coarse_stage: r_C = e([x_C, 0]) + W_mu [mu^C, 0] + W_g g_k + e_C
-        return self._expert(r_c, tau, cond)[..., : self.action_dim]  # eq:coarse_stage: v^_C = M_C . F_theta
+        return self._expert(r_c, tau, cond, inputs)[..., : self.action_dim]  # eq:coarse_stage: v^_C = M_C . F_theta
 
     def residual_velocity(
-        self, scaffold: torch.Tensor, x_d: torch.Tensor, tau: torch.Tensor, cond: BicpoCondition
+        self,
+        scaffold: torch.Tensor,
+        x_d: torch.Tensor,
+        tau: torch.Tensor,
+        cond: BicpoCondition,
+        inputs: ExpertInputs | None = None,
     ) -> torch.Tensor:
         """v^_D (B, H/2, d_a) at the noisy residual x_d given a scaffold (B, H/2, d_a), which is
-        stop-gradiented (eq:detail_stage)."""
+        stop-gradiented (eq:detail_stage); `inputs` as for scaffold_velocity."""
         r_d = (
             self.embed(torch.cat([scaffold.detach(), x_d], -1))
             + self.W_mu(torch.cat([cond.prior_scaffold, cond.prior_residual], -1))
             + self.W_g(cond.handoff)[:, None]
             + self.e_D
         )  # eq:detail_stage: r_D = e([sg(C^), x_D]) + W_mu [mu^C, mu^D] + W_g g_k + e_D
-        return self._expert(r_d, tau, cond)[..., self.action_dim :]  # eq:detail_stage: v^_D = M_D . F_theta
+        return self._expert(r_d, tau, cond, inputs)[..., self.action_dim :]  # eq:detail_stage: v^_D = M_D . F_theta
 
     def generate(
         self, eps_c: torch.Tensor, eps_d: torch.Tensor, cond: BicpoCondition, steps: int = 1
@@ -115,9 +127,10 @@ class OrderedGenerator(nn.Module):
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
             x_c, x_d = x[..., :width], x[..., width:]
-            v_c = self.scaffold_velocity(x_c, tau, cond)  # eq:coarse_stage
+            inputs = self.expert_inputs(tau, cond)
+            v_c = self.scaffold_velocity(x_c, tau, cond, inputs)  # eq:coarse_stage
             c_hat = x_c - tau[:, None, None] * v_c
-            return torch.cat([v_c, self.residual_velocity(c_hat, x_d, tau, cond)], -1)  # eq:detail_stage
+            return torch.cat([v_c, self.residual_velocity(c_hat, x_d, tau, cond, inputs)], -1)  # eq:detail_stage
 
         x = euler_sample(velocity, torch.cat([eps_c, eps_d], -1), steps)  # eq:flow_path, tau = 1 -> 0
         return x[..., :width], x[..., width:]
@@ -143,9 +156,10 @@ class OrderedGenerator(nn.Module):
         t = tau[:, None, None]
         x_c = (1 - t) * scaffold + t * eps_c  # eq:flow_path
         x_d = (1 - t) * residual + t * eps_d  # eq:flow_path
-        v_c = self.scaffold_velocity(x_c, tau, cond)
+        inputs = self.expert_inputs(tau, cond)
+        v_c = self.scaffold_velocity(x_c, tau, cond, inputs)
         c_hat = x_c - t * v_c
-        v_d = self.residual_velocity(c_hat if residual_given == "estimate" else scaffold, x_d, tau, cond)
+        v_d = self.residual_velocity(c_hat if residual_given == "estimate" else scaffold, x_d, tau, cond, inputs)
         return FlowTerms(
             scaffold_estimate=c_hat,
             scaffold_error=(v_c - (eps_c - scaffold)).square().mean((1, 2)),  # eq:struct_loss, eq:stage_energy (E^C)
