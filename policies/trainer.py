@@ -267,7 +267,7 @@ class Trainer:
         decay = [p for p in policy.parameters() if p.requires_grad and p.ndim >= 2]
         no_decay = [p for p in policy.parameters() if p.requires_grad and p.ndim < 2]
         groups = [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-        self.optimizer = torch.optim.AdamW([g for g in groups if g["params"]], lr=config.lr)
+        self.optimizer = torch.optim.AdamW([g for g in groups if g["params"]], lr=config.lr, fused=True)
         self.step = 0
         self.history: list[dict[str, float]] = []
         if resume_from is not None:
