@@ -1,6 +1,7 @@
 """Reference-relative Flow-DPO and chosen-only SFT: the loss by hand, Delta = 0 at the start, the
 parameters each policy kind may change, and short runs that move the policy the intended way."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,7 +10,7 @@ import torch
 from torch import nn
 
 import robots
-from bicpo_wbc.train.batches import Normalizer, PairLayout, Pairs
+from bicpo_wbc.train.batches import Frames, Normalizer, PairLayout, Pairs
 from bicpo_wbc.train.bundle import Bundle, load_bundle, save_bundle
 from bicpo_wbc.train.candidates import (
     CandidateConfig,
@@ -83,12 +84,23 @@ def random_pairs(requests: RequestBuffer, P: int = 8, q: float | None = None, se
 
 
 def replay_pairs(requests: RequestBuffer, seed: int = 1) -> Pairs:
-    """Demonstration pairs: the requests' inputs with random targets."""
-    fields = ("instruction", "instruction_mask", "visual", "visual_mask", "proprio", "executed", "history_mask",
-              "handoff", "prefix", "delay")  # fmt: skip
-    target = np.random.default_rng(seed).normal(scale=0.7, size=requests.prefix.shape).astype(np.float32)
-    referents = np.full((len(target), 2), -1, dtype=np.int64)
-    return Pairs(**{k: getattr(requests, k) for k in fields}, target=target, referents=referents)
+    """Demonstration pairs of the requests' shapes: two episodes of 40 random frames, a pair
+    at every other cycle."""
+    rng = np.random.default_rng(seed)
+    _, T, N, d_v = requests.visual.shape
+    H, d_a = requests.prefix.shape[1:]
+    F, n, d_p = 80, requests.executed.shape[-1], requests.proprio.shape[-1]
+    f32 = lambda *shape: rng.normal(scale=0.7, size=shape).astype(np.float32)  # noqa: E731
+    frames = Frames(
+        visual=f32(F, N, d_v), present=rng.random((F, N)) > 0.3, proprio=f32(F, d_p), executed=f32(F, n),
+        actions=f32(F, d_a), instruction=requests.instruction[:2], instruction_mask=requests.instruction_mask[:2],
+        start=np.array([0, 40]), length=np.array([40, 40]),
+    )  # fmt: skip
+    request = np.tile(np.arange(0, 36, 2), 2)
+    P = len(request)
+    layout = dataclasses.replace(PairLayout(), history=T, horizon=H)
+    return Pairs(frames=frames, layout=layout, episode=np.repeat([0, 1], P // 2), request=request,
+                 delay=np.full(P, 4), handoff=f32(P, 6 * n), referents=np.full((P, 2), -1))  # fmt: skip
 
 
 class QuadraticPolicy(ChunkPolicy):

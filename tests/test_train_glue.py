@@ -12,6 +12,7 @@ from bicpo_wbc.rollout import HandoffRollout
 from bicpo_wbc.sim import make_scene
 from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
 from bicpo_wbc.train.batches import (
+    INPUT_FIELDS,
     ROTATION_STD_FLOOR,
     STD_FLOOR,
     Normalizer,
@@ -22,6 +23,7 @@ from bicpo_wbc.train.batches import (
     with_handoff_normalized,
 )
 from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle
+from bicpo_wbc.train.referents import named_objects
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 from controllers.ik import task_space_chunk
 from controllers.timing import ServoState
@@ -42,18 +44,19 @@ def test_pairs_hold_the_rolled_handoff_and_the_aligned_targets(dataset, panda):
     pairs = build_pairs(dataset, panda, tokenizer, normalizer, layout, request_stride=1, n_objects=MAX_OBJECTS)
     episode = dataset.episodes[0]
     assert len(pairs) == 2 * (episode.length - 3)
+    arrays = pairs.arrays(np.arange(len(pairs)))
     r, k = 10, 3
     p = r  # episode 0, delay 3, request_stride 1: pair index = r
     state = ServoState(q=episode.servo_q[r], v=episode.servo_v[r], a=episode.servo_a[r], command=episode.servo_command[r])
     handoff = HandoffRollout(panda).roll(state, episode.action[r : r + k])
     np.testing.assert_allclose(pairs.handoff[p], handoff.features.astype(np.float32))
-    np.testing.assert_allclose(pairs.target[p], normalizer.actions(episode.task_action[r + k : r + k + 16]), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(arrays["target"][p], normalizer.actions(episode.task_action[r + k : r + k + 16]), rtol=1e-5, atol=1e-5)
     steps, valid = history_steps(r, layout)
     assert steps.tolist() == [2, 6, 10] and valid.all()
-    np.testing.assert_allclose(pairs.executed[p], normalizer.commands(episode.servo_command[[2, 6, 10]]), atol=1e-5)
+    np.testing.assert_allclose(arrays["executed"][p], normalizer.commands(episode.servo_command[[2, 6, 10]]), atol=1e-5)
     steps, valid = history_steps(1, layout)
     assert steps.tolist() == [0, 0, 1] and valid.tolist() == [False, False, True]
-    assert not pairs.history_mask[1][:2].any() and not pairs.visual_mask[1][:2].any()
+    assert not arrays["history_mask"][1][:2].any() and not arrays["visual_mask"][1][:2].any()
     red_block = make_scene("panda").object_names.index("red_block")  # "pick up the red block"
     assert pairs.referents.shape == (len(pairs), 2)
     assert (pairs.referents[:, 0] == red_block).all() and (pairs.referents[:, 1] == -1).all()
@@ -63,6 +66,73 @@ def test_pairs_hold_the_rolled_handoff_and_the_aligned_targets(dataset, panda):
         PairLayout(proprio="velocity")
     with pytest.raises(PairError, match="action_space 'task'"):
         PairLayout(proprio="position_pose", action_space="joint")
+
+
+def eager_pairs(dataset, robot, tokenizer, normalizer, layout, request_stride, n_objects):
+    """Every pair's PolicyBatch fields stacked (P, ...), built pair by pair from the module
+    docstring's definitions: the reference the batches gathered from frames must equal."""
+    rollout, H, rows = HandoffRollout(robot), layout.horizon, {name: [] for name in (*INPUT_FIELDS, "target", "referents")}
+    for episode in dataset.episodes:
+        actions = episode.task_action if layout.action_space == "task" else episode.action
+        ids, mask = tokenizer.encode([episode.instruction], length=layout.max_instruction)
+        objects = episode.objects.reshape(episode.length, n_objects, -1)
+        present = np.any(objects != 0, axis=-1)
+        proprio = layout.proprio_features(episode.state, normalizer, robot)
+        for k in layout.delays:
+            for r in range(0, episode.length - k, request_stride):
+                start = r + k if layout.alignment == "handoff" else r
+                if start < episode.labelled_from:
+                    continue
+                steps = r - layout.stride * np.arange(layout.history - 1, -1, -1)
+                valid, steps = steps >= 0, np.maximum(steps, 0)
+                state = ServoState(episode.servo_q[r], episode.servo_v[r], episode.servo_a[r], episode.servo_command[r])
+                held = lambda first: np.minimum(np.arange(first, first + H), episode.length - 1)  # noqa: E731
+                rows["instruction"].append(ids[0].numpy())
+                rows["instruction_mask"].append(mask[0].numpy())
+                rows["visual"].append(normalizer.objects(objects[steps], present[steps]))
+                rows["visual_mask"].append(present[steps] & valid[:, None])
+                rows["proprio"].append(proprio[steps])
+                rows["executed"].append(normalizer.commands(episode.servo_command[steps]))
+                rows["history_mask"].append(valid)
+                rows["handoff"].append(normalizer.handoff(rollout.roll(state, episode.action[r : r + k]).features))
+                rows["prefix"].append(normalizer.actions(actions[held(r)]))
+                rows["delay"].append(k)
+                rows["target"].append(normalizer.actions(actions[held(start)]))
+                rows["referents"].append(named_objects(episode.instruction, objects[r], present[r]))
+    kinds = {"instruction": np.int64, "instruction_mask": bool, "visual_mask": bool, "history_mask": bool,
+             "delay": np.int64, "referents": np.int64}  # fmt: skip
+    return {name: np.stack(values).astype(kinds.get(name, np.float32)) for name, values in rows.items()}
+
+
+@pytest.mark.parametrize(
+    "alignment, proprio, request_stride, labelled_from",
+    [("handoff", "position_pose", 2, 0), ("request", "position_velocity", 1, 0), ("handoff", "position", 1, 9)],
+)
+def test_batches_gathered_from_frames_equal_the_pairs_built_one_by_one(
+    dataset, panda, alignment, proprio, request_stride, labelled_from
+):
+    tokenizer, normalizer = suite_tokenizer("panda"), Normalizer.from_dataset(dataset, "task", MAX_OBJECTS)
+    normalizer = dataclasses.replace(normalizer, handoff_mean=np.full(48, 0.1), handoff_std=np.full(48, 2.0))
+    episodes = (dataset.episodes[0], dataclasses.replace(dataset.episodes[1], labelled_from=labelled_from))
+    data = dataclasses.replace(dataset, episodes=episodes)
+    layout = PairLayout(history=4, stride=5, delays=(3, 5), alignment=alignment, proprio=proprio)
+    pairs = build_pairs(data, panda, tokenizer, normalizer, layout, request_stride=request_stride,
+                        n_objects=MAX_OBJECTS)  # fmt: skip
+    eager = eager_pairs(data, panda, tokenizer, normalizer, layout, request_stride, MAX_OBJECTS)
+    assert len(pairs) == len(eager["target"]) > 40
+    index = np.random.default_rng(0).integers(0, len(pairs), 64)
+    for chosen in (np.arange(len(pairs)), index):
+        arrays, batch = pairs.arrays(chosen), pairs.batch(chosen)
+        for name, value in eager.items():
+            assert arrays[name].dtype == value.dtype and np.array_equal(arrays[name], value[chosen]), name
+            assert torch.equal(getattr(batch, name), torch.from_numpy(value[chosen])), name
+    train, val = pairs.split(0.25, seed=3)
+    order = np.random.default_rng(3).permutation(len(pairs))
+    cut = int(round(0.25 * len(pairs)))
+    for part, rows in ((train, order[cut:]), (val, order[:cut])):
+        np.testing.assert_array_equal(part.arrays(np.arange(len(part)))["target"], eager["target"][rows])
+    assert [len(b.target) for b in val.batches(8)] == [8] * (len(val) // 8) + ([len(val) % 8] if len(val) % 8 else [])
+    assert torch.equal(torch.cat([b.target for b in val.batches(8)]), torch.from_numpy(eager["target"][order[:cut]]))
 
 
 def test_pose_proprio_is_the_position_and_its_normalized_forward_kinematics(dataset, panda):
@@ -98,7 +168,7 @@ def test_object_tokens_normalize_over_the_real_rows_and_padding_stays_zero(datas
     np.testing.assert_allclose(normalized[present], (objects[present] - real.mean(0)) / normalizer.object_std)
     pairs = build_pairs(dataset, panda, suite_tokenizer("panda"), normalizer, PairLayout(history=1, delays=(3,)),
                         request_stride=1, n_objects=MAX_OBJECTS)  # fmt: skip
-    np.testing.assert_allclose(pairs.visual[5, 0], normalized[5], atol=1e-5)
+    np.testing.assert_allclose(pairs.arrays(np.array([5]))["visual"][0, 0], normalized[5], atol=1e-5)
     red_block = make_scene("panda").object_names.index("red_block")  # referents read the raw tokens
     assert (pairs.referents[:, 0] == red_block).all()
     with pytest.raises(PairError, match="no object rows"):
@@ -129,7 +199,9 @@ def test_handoff_features_are_normalized_by_the_pairs_own_statistics(dataset, pa
     moving = raw.handoff.std(0) > STD_FLOOR
     np.testing.assert_allclose(pairs.handoff.mean(0), 0.0, atol=1e-4)
     np.testing.assert_allclose(pairs.handoff.std(0)[moving], 1.0, atol=1e-3)
-    np.testing.assert_array_equal(pairs.target, raw.target)  # nothing else changes
+    every = np.arange(len(raw))
+    np.testing.assert_array_equal(pairs.arrays(every)["target"], raw.arrays(every)["target"])
+    assert pairs.frames is raw.frames  # nothing else changes
     again = build_pairs(dataset, panda, suite_tokenizer("panda"), normalizer, layout, n_objects=MAX_OBJECTS)
     np.testing.assert_allclose(again.handoff, pairs.handoff, atol=1e-5)  # what a bundle's replay builds
     with pytest.raises(PairError, match="normalized already"):
@@ -228,13 +300,14 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
     dataset = load_dataset(write_dataset(tmp_path / "panda", list(result.episodes), robot="panda", fps=20.0))
     pairs = build_pairs(dataset, panda, tokenizer, normalizer, layout, request_stride=1, n_objects=MAX_OBJECTS)
     requests = sources[0].buffer()
+    arrays = pairs.arrays(np.arange(len(pairs)))
     assert len(requests) >= 4 and requests.proprio.shape[-1] == layout.proprio_dim(panda.spec)
     for j, cycle in enumerate(requests.cycle):
         for name in ("visual", "visual_mask", "proprio", "executed", "history_mask", "instruction"):
             # the dataset stores measured states in float32: their forward kinematics (the
             # "position_pose" features, over a 5 mm std) differ from the run's by ~1e-5
             atol = 1e-4 if name == "proprio" else 1e-5
-            np.testing.assert_allclose(getattr(requests, name)[j], getattr(pairs, name)[cycle], atol=atol, err_msg=name)
+            np.testing.assert_allclose(getattr(requests, name)[j], arrays[name][cycle], atol=atol, err_msg=name)
         np.testing.assert_allclose(requests.handoff[j], pairs.handoff[cycle], atol=1e-5)
     silent = bundle_source(dataclasses.replace(bundle, handoff_active=False), scene, task.instruction)
     assert not np.allclose(normalizer.handoff(np.zeros(6 * n)), 0.0)  # zero features do not normalize to zero
@@ -251,7 +324,8 @@ def test_pairs_target_only_the_expert_labelled_cycles(dataset, panda):
         pairs = build_pairs(corrected, panda, tokenizer, normalizer, layout, request_stride=1, n_objects=MAX_OBJECTS)
         assert len(pairs) == episode.length - 3 - first  # requests r = first .. length - 4
         start = first + 3 if alignment == "handoff" else first
-        np.testing.assert_allclose(pairs.target[0], normalizer.actions(episode.task_action[start : start + 16]),
+        target = pairs.arrays(np.array([0]))["target"][0]
+        np.testing.assert_allclose(target, normalizer.actions(episode.task_action[start : start + 16]),
                                    rtol=1e-5, atol=1e-5)  # fmt: skip
 
 

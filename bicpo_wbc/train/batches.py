@@ -217,35 +217,84 @@ def _action_floor(stats: dict, column: str) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class Pairs:
-    """Every training pair of a dataset as stacked arrays (P pairs).
+class Frames:
+    """The per-cycle inputs of a dataset's episodes, normalized once and concatenated over the
+    episodes (F cycles in all, E episodes), from which `Pairs` assembles its batches.
 
-    Attributes: instruction (P, L) int64, instruction_mask (P, L) bool, visual (P, T, N, d_v),
-    visual_mask (P, T, N), proprio (P, T, d_p), executed (P, T, n), history_mask (P, T),
-    handoff (P, 6n), prefix (P, H, d_a), delay (P,), target (P, H, d_a), referents (P, R) int64
-    (-1 where a slot names nothing); float32 where float.
+    Attributes: visual (F, N, d_v) float32 (zero rows on padding), present (F, N) bool (real
+    object rows), proprio (F, d_p) float32, executed (F, n) float32 (servo.command, u_{t-1}),
+    actions (F, d_a) float32; instruction (E, L) int64 and instruction_mask (E, L) bool;
+    start (E,) int64, each episode's first row, and length (E,) int64, its cycles.
     """
 
-    instruction: np.ndarray
-    instruction_mask: np.ndarray
     visual: np.ndarray
-    visual_mask: np.ndarray
+    present: np.ndarray
     proprio: np.ndarray
     executed: np.ndarray
-    history_mask: np.ndarray
-    handoff: np.ndarray
-    prefix: np.ndarray
+    actions: np.ndarray
+    instruction: np.ndarray
+    instruction_mask: np.ndarray
+    start: np.ndarray
+    length: np.ndarray
+
+
+@dataclass(frozen=True)
+class Pairs:
+    """Training pairs (P of them) as an index into the episodes' frames: a batch's history,
+    target and prefix rows are gathered when it is asked for, so memory grows with the cycles
+    of the data, not with P times a pair's T history steps and 2H actions.
+
+    Attributes:
+        frames: the episodes' per-cycle inputs (shared by splits and views).
+        layout: the PairLayout the pairs were built for (T, s, H, alignment).
+        episode: (P,) int64 episode of each pair (a row of frames.start).
+        request: (P,) int64 the request cycle r within the episode.
+        delay: (P,) int64 the delay k.
+        handoff: (P, 6n) float32 rolled handoff features [h_{r+k}; dh].
+        referents: (P, R) int64 the request step's object rows the instruction names (-1: none).
+    """
+
+    frames: Frames
+    layout: PairLayout
+    episode: np.ndarray
+    request: np.ndarray
     delay: np.ndarray
-    target: np.ndarray
+    handoff: np.ndarray
     referents: np.ndarray
 
     def __len__(self) -> int:
-        return self.target.shape[0]
+        return self.episode.shape[0]
+
+    def arrays(self, index: np.ndarray) -> dict[str, np.ndarray]:
+        """The PolicyBatch fields of the pairs at `index` (B,) as numpy arrays, by name (see
+        PolicyBatch for shapes): the history steps ending at r (`history_steps`), the target
+        from r + k ("handoff" alignment) or r ("request"), the prefix from r, both holding the
+        episode's last action past its end."""
+        f, layout = self.frames, self.layout
+        episode, request, delay = self.episode[index], self.request[index], self.delay[index]
+        start, last = f.start[episode][:, None], (f.start[episode] + f.length[episode] - 1)[:, None]
+        steps, valid = history_steps(request, layout)  # (B, T)
+        rows = start + steps
+        first = request + delay if layout.alignment == "handoff" else request
+        horizon = np.arange(layout.horizon)
+        return {
+            "instruction": f.instruction[episode],
+            "instruction_mask": f.instruction_mask[episode],
+            "visual": f.visual[rows],
+            "visual_mask": f.present[rows] & valid[..., None],
+            "proprio": f.proprio[rows],
+            "executed": f.executed[rows],
+            "history_mask": valid,
+            "handoff": self.handoff[index],
+            "prefix": f.actions[np.minimum(start + request[:, None] + horizon, last)],
+            "delay": delay,
+            "target": f.actions[np.minimum(start + first[:, None] + horizon, last)],
+            "referents": self.referents[index],
+        }
 
     def batch(self, index: np.ndarray) -> PolicyBatch:
         """The pairs at `index` as a PolicyBatch (torch float32 / int64 / bool)."""
-        t = {name: torch.from_numpy(np.ascontiguousarray(getattr(self, name)[index])) for name in _FIELDS}
-        return PolicyBatch(**t)
+        return PolicyBatch(**{name: torch.from_numpy(value) for name, value in self.arrays(index).items()})
 
     def sampler(self, history_dropout: float = 0.0):
         """A trainer batch source: (generator, batch_size) -> PolicyBatch of random pairs.
@@ -271,22 +320,41 @@ class Pairs:
 
         return sample
 
-    def batches(self, batch_size: int) -> list[PolicyBatch]:
-        """All pairs, in order, as PolicyBatches of up to `batch_size` (for validation)."""
-        return [self.batch(np.arange(i, min(i + batch_size, len(self)))) for i in range(0, len(self), batch_size)]
+    def batches(self, batch_size: int) -> "PairBatches":
+        """All pairs, in order, as PolicyBatches of up to `batch_size` (for validation),
+        assembled one at a time as they are iterated."""
+        return PairBatches(self, batch_size)
 
     def split(self, validation_fraction: float, seed: int) -> tuple["Pairs", "Pairs"]:
-        """Random (train, validation) split of the pairs."""
+        """Random (train, validation) split of the pairs (sharing the frames)."""
         order = np.random.default_rng(seed).permutation(len(self))
         cut = max(1, int(round(len(self) * validation_fraction)))
-        pick = lambda idx: Pairs(**{n: getattr(self, n)[idx] for n in _FIELDS})  # noqa: E731
-        return pick(order[cut:]), pick(order[:cut])
+        return self.subset(order[cut:]), self.subset(order[:cut])
+
+    def subset(self, index: np.ndarray) -> "Pairs":
+        """The pairs at `index` (sharing the frames)."""
+        per_pair = {name: getattr(self, name)[index] for name in ("episode", "request", "delay", "handoff", "referents")}
+        return dataclasses.replace(self, **per_pair)
+
+
+@dataclass(frozen=True)
+class PairBatches:
+    """A re-iterable of a Pairs' batches, in order, `batch_size` pairs each (the last fewer)."""
+
+    pairs: Pairs
+    batch_size: int
+
+    def __len__(self) -> int:
+        return -(-len(self.pairs) // self.batch_size)
+
+    def __iter__(self):
+        for i in range(0, len(self.pairs), self.batch_size):
+            yield self.pairs.batch(np.arange(i, min(i + self.batch_size, len(self.pairs))))
 
 
 #: The PolicyBatch inputs of one request (everything but the training target), in field order.
 INPUT_FIELDS = ("instruction", "instruction_mask", "visual", "visual_mask", "proprio", "executed", "history_mask",
                 "handoff", "prefix", "delay")  # fmt: skip
-_FIELDS = (*INPUT_FIELDS, "target", "referents")
 
 
 def with_handoff_normalized(pairs: Pairs, normalizer: Normalizer) -> tuple[Pairs, Normalizer]:
@@ -299,9 +367,10 @@ def with_handoff_normalized(pairs: Pairs, normalizer: Normalizer) -> tuple[Pairs
     return dataclasses.replace(pairs, handoff=fitted.handoff(pairs.handoff).astype(np.float32)), fitted
 
 
-def history_steps(request: int, layout: PairLayout) -> tuple[np.ndarray, np.ndarray]:
-    """Cycles (T,) of the history steps ending at `request`, clamped at 0, and their mask."""
-    steps = request - layout.stride * np.arange(layout.history - 1, -1, -1)
+def history_steps(request: int | np.ndarray, layout: PairLayout) -> tuple[np.ndarray, np.ndarray]:
+    """Cycles (..., T) of the history steps ending at `request` (an int or an array (...,)),
+    clamped at 0, and their mask."""
+    steps = np.asarray(request)[..., None] - layout.stride * np.arange(layout.history - 1, -1, -1)
     return np.maximum(steps, 0), steps >= 0
 
 
@@ -316,45 +385,59 @@ def build_pairs(
     n_objects: int,
 ) -> Pairs:
     """Every (r, k) pair: r on a `request_stride` grid, k in layout.delays, r + k in the episode,
-    and the target's first action the expert's (its cycle >= the episode's labelled_from)."""
+    and the target's first action the expert's (its cycle >= the episode's labelled_from).
+    The frames are normalized once; each pair keeps its rolled handoff features and referents."""
     rollout = HandoffRollout(robot)
-    n, H = robot.spec.n, layout.horizon
-    rows = {name: [] for name in _FIELDS}
-    for episode in dataset.episodes:
+    n = robot.spec.n
+    lengths = np.array([e.length for e in dataset.episodes], dtype=np.int64)
+    if not len(lengths):
+        raise PairError("the dataset yields no training pairs (it holds no episodes)")
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    first = dataset.episodes[0]
+    d_a = (first.task_action if layout.action_space == "task" else first.action).shape[1]
+    total, d_v = int(lengths.sum()), first.objects.shape[1] // n_objects
+    frames = Frames(
+        visual=np.empty((total, n_objects, d_v), np.float32),
+        present=np.empty((total, n_objects), bool),
+        proprio=np.empty((total, layout.proprio_dim(robot.spec)), np.float32),
+        executed=np.empty((total, n), np.float32),
+        actions=np.empty((total, d_a), np.float32),
+        instruction=np.empty((len(lengths), layout.max_instruction), np.int64),
+        instruction_mask=np.empty((len(lengths), layout.max_instruction), bool),
+        start=starts,
+        length=lengths,
+    )
+    columns = {name: [] for name in ("episode", "request", "delay", "handoff", "referents")}
+    for e, episode in enumerate(dataset.episodes):
+        rows = slice(starts[e], starts[e] + episode.length)
         actions = episode.task_action if layout.action_space == "task" else episode.action
         ids, mask = tokenizer.encode([episode.instruction], length=layout.max_instruction)
+        frames.instruction[e], frames.instruction_mask[e] = ids[0].numpy(), mask[0].numpy()
         objects = episode.objects.reshape(episode.length, n_objects, -1)
         present = np.any(objects != 0, axis=-1)  # (length, N)
-        proprio = layout.proprio_features(episode.state, normalizer, robot)  # (length, d_p)
+        frames.visual[rows] = normalizer.objects(objects, present)
+        frames.present[rows] = present
+        frames.proprio[rows] = layout.proprio_features(episode.state, normalizer, robot)
+        frames.executed[rows] = normalizer.commands(episode.servo_command)
+        frames.actions[rows] = normalizer.actions(actions)
         for k in layout.delays:
             for r in range(0, episode.length - k, request_stride):
                 start = r + k if layout.alignment == "handoff" else r
                 if start < episode.labelled_from:
                     continue
-                steps, valid = history_steps(r, layout)
                 state = ServoState(
                     q=episode.servo_q[r], v=episode.servo_v[r], a=episode.servo_a[r], command=episode.servo_command[r]
                 )
                 handoff = rollout.roll(state, episode.action[r : r + k])
-                index = np.minimum(np.arange(start, start + H), episode.length - 1)
-                prefix_index = np.minimum(np.arange(r, r + H), episode.length - 1)
-                rows["instruction"].append(ids[0].numpy())
-                rows["instruction_mask"].append(mask[0].numpy())
-                rows["visual"].append(normalizer.objects(objects[steps], present[steps]))
-                rows["visual_mask"].append(present[steps] & valid[:, None])
-                rows["proprio"].append(proprio[steps])
-                rows["executed"].append(normalizer.commands(episode.servo_command[steps]))
-                rows["history_mask"].append(valid)
-                rows["handoff"].append(normalizer.handoff(handoff.features))
-                rows["prefix"].append(normalizer.actions(actions[prefix_index]))
-                rows["delay"].append(k)
-                rows["target"].append(normalizer.actions(actions[index]))
-                rows["referents"].append(named_objects(episode.instruction, objects[r], present[r]))
-    if not rows["target"]:
+                columns["episode"].append(e)
+                columns["request"].append(r)
+                columns["delay"].append(k)
+                columns["handoff"].append(normalizer.handoff(handoff.features).astype(np.float32))
+                columns["referents"].append(named_objects(episode.instruction, objects[r], present[r]))
+    if not columns["episode"]:
         raise PairError("the dataset yields no training pairs (episodes shorter than the delays?)")
-    dtypes = {"instruction": np.int64, "instruction_mask": bool, "visual_mask": bool, "history_mask": bool,
-              "delay": np.int64, "referents": np.int64}  # fmt: skip
-    arrays = {name: np.stack(values).astype(dtypes.get(name, np.float32)) for name, values in rows.items()}
-    if arrays["handoff"].shape[1] != 6 * n:
-        raise PairError(f"handoff features have width {arrays['handoff'].shape[1]}, expected {6 * n}")
-    return Pairs(**arrays)
+    per_pair = {name: np.array(values, dtype=np.int64) for name, values in columns.items() if name != "handoff"}
+    handoff = np.stack(columns["handoff"])
+    if handoff.shape[1] != 6 * n:
+        raise PairError(f"handoff features have width {handoff.shape[1]}, expected {6 * n}")
+    return Pairs(frames=frames, layout=layout, handoff=handoff, **per_pair)

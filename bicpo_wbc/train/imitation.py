@@ -114,6 +114,27 @@ def make_policy(
     raise ValueError(f"unknown policy kind {kind!r}; known: bicpo, flow-matching, rtc, legato")
 
 
+def demonstration_pairs(
+    data: Path, robot: robots.Robot, tokenizer: WordTokenizer, layout: PairLayout, normalizer: Normalizer | None = None
+) -> tuple[Pairs, Normalizer]:
+    """The training pairs of the demonstrations in `data` and the normalizer they were built
+    with: `normalizer` as given, or (None) the dataset's statistics with the pairs' handoff
+    statistics (`with_handoff_normalized`). The episodes are not kept: the pairs hold their
+    normalized frames.
+
+    Raises:
+        ValueError: `data` holds another robot's episodes.
+    """
+    dataset = load_dataset(data)
+    if dataset.robot != robot.spec.name:
+        raise ValueError(f"{data}: demonstrations of robot {dataset.robot!r}, not {robot.spec.name!r}")
+    if normalizer is not None:
+        return build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS), normalizer
+    normalizer = Normalizer.from_dataset(dataset, layout.action_space, MAX_OBJECTS)
+    return with_handoff_normalized(build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS),
+                                   normalizer)  # fmt: skip
+
+
 def _without_handoff(pairs: Pairs) -> Pairs:
     return dataclasses.replace(pairs, handoff=pairs.handoff * 0.0)
 
@@ -147,16 +168,10 @@ def train(
     the dataset's statistics and the pairs' handoff statistics (`with_handoff_normalized`)."""
     torch.manual_seed(seed)
     robot = robots.load_robot(robot_name)
-    dataset = load_dataset(data)
-    if dataset.robot != robot_name:
-        raise ValueError(f"{data}: demonstrations of robot {dataset.robot!r}, not {robot_name!r}")
     alignment = "handoff" if kind == "bicpo" else "request"
     layout = PairLayout(alignment=alignment, proprio=proprio)
     tokenizer = suite_tokenizer(robot_name)
-    normalizer = Normalizer.from_dataset(dataset, layout.action_space, MAX_OBJECTS)
-    pairs, normalizer = with_handoff_normalized(
-        build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS), normalizer
-    )
+    pairs, normalizer = demonstration_pairs(data, robot, tokenizer, layout)
     train_pairs, val_pairs = pairs.split(0.1, seed)
     policy = make_policy(kind, robot, layout, tokenizer, size, variant)
     warmup = steps if warmup_steps is None else warmup_steps
@@ -254,11 +269,8 @@ def continue_training(
     if bundle.normalizer.handoff_mean is None:
         raise ValueError(f"{source}: its normalizer has no handoff statistics (a bundle of older code)")
     torch.manual_seed(seed)
-    dataset = load_dataset(data)
-    if dataset.robot != robot_name:
-        raise ValueError(f"{data}: demonstrations of robot {dataset.robot!r}, not {robot_name!r}")
-    pairs = build_pairs(dataset, robots.load_robot(robot_name), bundle.tokenizer, bundle.normalizer, bundle.layout,
-                        n_objects=MAX_OBJECTS)  # fmt: skip
+    pairs, _ = demonstration_pairs(data, robots.load_robot(robot_name), bundle.tokenizer, bundle.layout,
+                                   bundle.normalizer)  # fmt: skip
     train_pairs, val_pairs = pairs.split(0.1, seed)
     imitation = stage == "imitation"
     fit = _StageFit(stage, _without_handoff if imitation else (lambda p: p), not imitation, steps, lr)
