@@ -248,6 +248,27 @@ def test_padding_does_not_change_the_output(entry, pool):
     torch.testing.assert_close(sample(model, batch), sample(model, padded), rtol=1e-5, atol=1e-5)
 
 
+def test_object_rows_padded_in_some_samples_only_are_masked_and_trailing_padding_is_left_out():
+    model, batch = make_model(), make_batch(TINY, gen(), objects=3)
+    with torch.no_grad():
+        model.generator.W_g.weight.normal_()
+    b, t, n, dv = batch.visual.shape
+    visual = torch.cat([batch.visual, 1e3 * torch.randn(b, t, 2, dv, generator=gen(4))], dim=2)
+    visual_mask = torch.cat([batch.visual_mask, torch.zeros(b, t, 2, dtype=torch.bool)], dim=2)
+    visual_mask[0, :, n:] = True  # sample 0 has five objects: the last rows stay in the batch
+    padded = dataclasses.replace(batch, visual=visual, visual_mask=visual_mask)
+    unused = visual_mask.clone()
+    unused[0, :, n:] = False  # the two rows padding in every sample
+    with torch.no_grad():
+        a, c = model.condition(batch), model.condition(padded)
+        trailing = model.condition(dataclasses.replace(padded, visual_mask=unused))
+    assert c.context.shape[1] == n + 2 and trailing.context.shape[1] == n
+    for name in ("behavior", "memory", "prior"):
+        torch.testing.assert_close(getattr(a, name)[1:], getattr(c, name)[1:], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(getattr(a, name), getattr(trailing, name), rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(a.behavior[0], c.behavior[0], atol=1e-3)  # its two more objects are read
+
+
 def test_an_empty_instruction_or_scene_gives_finite_outputs():
     model, batch = make_model(), make_batch(TINY, gen())
     instruction_mask, visual_mask = batch.instruction_mask.clone(), batch.visual_mask.clone()

@@ -26,7 +26,7 @@ class BicpoCondition:
 
     Attributes:
         context: (B, N, d) Phi_r, the request step's visual tokens (instruction-routed under the
-            visual-query entry).
+            visual-query entry; N leaves out the object rows that are padding in the whole batch).
         context_mask: (B, N) bool, True on real tokens.
         behavior: (B, d) z_r.
         memory: (B, d) m_r.

@@ -140,11 +140,15 @@ class BicpoVLA(ChunkPolicy):
         return condition, read
 
     def _visual(self, batch: PolicyBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """Visual tokens (B, T, N, d) and mask (B, T, N); padded inputs are zeroed first."""
+        """Visual tokens (B, T, N', d) and mask (B, T, N'); padded inputs are zeroed first. Object
+        rows past the last one real anywhere in the batch (a scene's padding, N' <= N) are left
+        out: every attention and pooling over the tokens masks them, so they change nothing."""
         mask = batch.visual_mask
         raw = batch.visual.masked_fill(~mask[..., None], 0.0)
         if isinstance(self.visual_tokens, ObjectTokenizer):
-            return self.visual_tokens(raw), mask
+            used = mask.flatten(0, 1).any(0).nonzero()
+            rows = int(used.max()) + 1 if len(used) else 1
+            return self.visual_tokens(raw[:, :, :rows]), mask[:, :, :rows]
         b, t, n, _ = raw.shape
         s = self.config.image_size
         tokens = self.visual_tokens(raw.reshape(b * t * n, 3, s, s))  # (B T N_cam, P, d)
