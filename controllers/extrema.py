@@ -2,32 +2,40 @@
 
 Ruckig's free edition's own `Trajectory.position_extrema` misses extrema of some profiles
 (pantor/ruckig#215, fixed only in the Pro edition): it reported 1.7569 rad for a Panda trajectory
-that reaches 1.8815 rad, past the 1.7628 rad limit. Do not trust it. The exact range here comes
+that reaches 1.8815 rad, past the 1.7628 rad limit (its `Profile::get_position_extrema` looks
+for zeros of the velocity only in phases with jerk, not in those of constant acceleration). Do not
+trust it. The exact range here comes
 from the trajectory's piecewise-constant-jerk profiles themselves: within each phase,
 p(t) = p0 + v0 t + a0 t^2 / 2 + j t^3 / 6, whose extrema are at the phase's ends or where
 v(t) = v0 + a0 t + j t^2 / 2 = 0.
 
-Copying the profiles out of Ruckig costs more than the arithmetic, so a caller first asks
-`position_range_bound`, which needs only the trajectory's two end states, and computes the exact
-range only for the degrees of freedom whose bound reaches a limit.
+Copying the profiles out of Ruckig costs more than the arithmetic, so a caller first bounds the
+range with `position_range_bound` from a few states of the trajectory that `Trajectory.at_time`
+gives for all degrees of freedom at once (its two ends, then, where that is not enough, a few
+states in between), and computes the exact range only for the degrees of freedom whose bound
+still reaches a limit.
 
-Why the bound holds. Every phase of a Ruckig position trajectory keeps |a| <= A = max(a_max, |a0|):
-the braking pre-phase ramps an initial acceleration beyond a_max down to it and then holds it,
-or brakes the velocity at -a_max (Ruckig's `BrakeProfile`); the seven-phase profile is accepted
-only with its acceleration plateaus a[1], a[3], a[5] within a_max + 1e-12 and its final
-acceleration within 1e-10 of the target's (zero here), and its acceleration is linear in between
-(`Profile::check`); after its own profile a degree of freedom keeps its final acceleration.
-`A_SLACK` covers those 1e-10. So over the duration D, with the start (p0, v0) and the end (pf, vf)
-as Ruckig integrates them, v0 - A t <= v(t) <= v0 + A t and vf - A (D - t) <= v(t) <= vf + A (D - t),
-and integrating,
+Why the bound holds. Every phase of a Ruckig position trajectory keeps |a| <= max(a_max, |a0|),
+a0 its initial acceleration: the braking pre-phase ramps an initial acceleration beyond a_max down
+to it and then holds it, or brakes the velocity at -a_max (Ruckig's `BrakeProfile`); the
+seven-phase profile is accepted only with its acceleration plateaus a[1], a[3], a[5] within
+a_max + 1e-12 and its final acceleration within 1e-10 of the target's (zero here), and its
+acceleration is linear in between (`Profile::check`); after its own profile a degree of freedom
+keeps its final acceleration. `acceleration_bound` A adds `A_SLACK` for those tolerances. So over
+any stretch of the trajectory of duration D, from (p0, v0) to (pf, vf) as `at_time` integrates
+them, v0 - A t <= v(t) <= v0 + A t and vf - A (D - t) <= v(t) <= vf + A (D - t), and integrating,
 
     p(t) <= F(t) = p0 + v0 t + A t^2 / 2,        p(t) <= G(t) = pf - vf (D - t) + A (D - t)^2 / 2.
 
 F - G is linear in t with slope v0 - vf + A D > 0 (the velocity cannot change by more than A D),
 so it changes sign once, at t*; below t* the smaller of the two convex functions is F, above it
 G, and a convex function peaks at an end of an interval: max p <= max(p0, pf, F(clip(t*, 0, D))).
-The lower bound is the mirror image. The bound does not use v_max: Ruckig's profile may exceed
-it at the start when both v0 and a0 are high.
+Where t* lies outside [0, D], max(p0, pf) alone bounds p, so max(p0, pf, F(t*)) bounds it for
+every t*. The lower bound is the mirror image. The excursion beyond the ends is about A D^2 / 8,
+so splitting a trajectory into S pieces between states sampled with `at_time` divides it by S^2. The bound does not use v_max: Ruckig's profile may exceed it at the start
+when both v0 and a0 are high. Its round-off (about 1e-15 rad) lies far inside the slack that the
+exact check allows beyond a limit, so a degree of freedom the bound keeps inside a limit also
+passes the exact check.
 """
 
 from __future__ import annotations
@@ -38,55 +46,59 @@ import numpy as np
 from ruckig import Trajectory
 
 _EPS = 1e-12
-#: Relative slack on the acceleration bound A: Ruckig's tolerances (1e-10 absolute at most).
+#: Relative slack on the acceleration bound: Ruckig's tolerances (1e-10 absolute at most).
 A_SLACK = 1e-6
-#: Phases per degree of freedom in `profile_phases`: the two braking pre-phases, then seven.
+_MIRROR = np.array([1.0, -1.0])
+#: Phases per degree of freedom in `profile_phases`: seven profile phases, two braking pre-phases.
 PHASES = 9
 
 
+def acceleration_bound(a0: np.ndarray, a_max: np.ndarray) -> np.ndarray:
+    """Bound (..., n) on |a| over a whole Ruckig trajectory that starts at acceleration a0
+    (..., n), with acceleration limits a_max (n,): max(a_max, |a0|) (1 + A_SLACK)."""
+    return np.maximum(a_max, np.abs(a0)) * (1.0 + A_SLACK)
+
+
 def position_range_bound(
-    p0: np.ndarray,
-    v0: np.ndarray,
-    a0: np.ndarray,
-    pf: np.ndarray,
-    vf: np.ndarray,
-    duration: np.ndarray | float,
-    a_max: np.ndarray,
+    samples: np.ndarray, step: np.ndarray, accel: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Conservative lowest and highest position of each degree of freedom over a Ruckig trajectory
-    of `duration` D (s) from (p0, v0, a0) to the end (pf, vf) as the trajectory reports it at D
-    (see the module docstring for the proof).
+    """Conservative lowest and highest position of each degree of freedom over a stretch of a
+    Ruckig trajectory sampled at S + 1 equally spaced times, during which |a| <= accel (see the
+    module docstring for the proof: the bound of each of the S pieces between two samples).
 
     Args:
-        p0, v0, a0, pf, vf: start position, velocity, acceleration and end position, velocity,
-            shapes (..., n), broadcasting with duration (..., 1) or a float.
-        a_max: (n,) acceleration limits.
+        samples: (..., S + 1, 2, n) position and velocity at times 0, h, ..., S h.
+        step: (...,) h (s).
+        accel: (..., n) bound on |a| (`acceleration_bound`).
 
     Returns:
-        low, high: (..., n). A degree of freedom whose premise |v0 - vf| < A D fails (Ruckig broke
-        its own acceleration limit) gets (-inf, inf), so that the caller checks it exactly.
+        low, high: (..., n). A degree of freedom whose premise |v(t) - v(t + h)| < accel h fails
+        on some piece (Ruckig broke its own acceleration limit) gets (-inf, inf), so that the
+        caller checks it exactly.
     """
-    accel = np.maximum(a_max, np.abs(a0)) * (1.0 + A_SLACK)
-    swing = accel * duration
-    half = swing * (duration / 2.0)
-    gap = pf - p0 - vf * duration
-    turn = v0 - vf
-    # crossing times of F and G (upper) and of their mirror images (lower), clipped to [0, D]
-    up = np.minimum(np.maximum((gap + half) / (turn + swing), 0.0), duration)
-    down = np.minimum(np.maximum((gap - half) / (turn - swing), 0.0), duration)
-    high = np.maximum(np.maximum(p0, pf), p0 + up * (v0 + up * (accel / 2.0)))
-    low = np.minimum(np.minimum(p0, pf), p0 + down * (v0 - down * (accel / 2.0)))
-    broken = ~(np.abs(turn) < swing)
-    if broken.any():
-        high = np.where(broken, np.inf, high)
-        low = np.where(broken, -np.inf, low)
-    return low, high
+    # the upper bound of x and of -x at once: leading axis (2,), the second mirrored
+    mirrored = samples * _MIRROR.reshape((2,) + (1,) * samples.ndim)
+    p0, v0 = mirrored[..., :-1, 0, :], mirrored[..., :-1, 1, :]
+    pf, vf = mirrored[..., 1:, 0, :], mirrored[..., 1:, 1, :]
+    h = step[..., None, None]
+    accel = accel[..., None, :]
+    swing = accel * h
+    half = swing * h * 0.5
+    slope = v0 - vf + swing  # of F - G, positive when the premise holds
+    # t* where F = G; outside [0, h] the bound is max(p0, pf), below max(p0, pf, F(t*)) there
+    t = (pf - p0 - vf * h + half) / slope
+    top = np.maximum(np.maximum(p0, pf), p0 + t * (v0 + t * (accel * 0.5))).max(axis=-2)
+    holds = (slope > 0.0).all(axis=(0, -2))
+    if not holds.all():
+        top = np.where(holds, top, np.inf)
+    return -top[1], top[0]
 
 
 def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.ndarray:
     """Every phase of the selected degrees of freedom of the selected trajectories, pairs
     (trajectory, its dofs): array (m, 5, PHASES) of (p0, v0, a0, jerk, duration) per phase, one
-    row per degree of freedom in the order given.
+    row per degree of freedom in the order given: the seven profile phases, then the two braking
+    pre-phases.
 
     The seven profile phases always count (a zero-length one is its start point); a braking
     pre-phase counts only when it lasts (an unused one holds no state): in its slot stands a copy
@@ -97,20 +109,25 @@ def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.
         section = trajectory.profiles[0]
         for dof in dofs:
             profile = section[dof]
-            p, v, a, j, t = profile.p, profile.v, profile.a, profile.j, profile.t
+            p, v, a, j, t = profile.p, profile.v, profile.a, profile.j, profile.t  # 8, 8, 8, 7, 7
             brake = profile.brake
             if brake.duration > 0.0:
                 bp, bv, ba, bj, bt = brake.p, brake.v, brake.a, brake.j, brake.t
                 i = 1 if bt[1] > 0.0 else 0
-                rows.append([
-                    [bp[0], bp[i], *p[:7]], [bv[0], bv[i], *v[:7]], [ba[0], ba[i], *a[:7]],
-                    [bj[0], bj[i], *j], [bt[0], bt[i], *t],
-                ])  # fmt: skip
+                p[7], v[7], a[7] = bp[0], bv[0], ba[0]  # in place of the profile's end state
+                p.append(bp[i])
+                v.append(bv[i])
+                a.append(ba[i])
+                j += (bj[0], bj[i])
+                t += (bt[0], bt[i])
             else:
-                rows.append([
-                    [p[0], p[0], *p[:7]], [v[0], v[0], *v[:7]], [a[0], a[0], *a[:7]],
-                    [j[0], j[0], *j], [t[0], t[0], *t],
-                ])  # fmt: skip
+                p[7], v[7], a[7] = p[0], v[0], a[0]
+                p.append(p[0])
+                v.append(v[0])
+                a.append(a[0])
+                j += (j[0], j[0])
+                t += (t[0], t[0])
+            rows.append((p, v, a, j, t))
     return np.array(rows, dtype=np.float64).reshape(len(rows), 5, PHASES)
 
 

@@ -23,11 +23,13 @@ import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError
-from controllers.extrema import phase_position_range, position_range_bound, profile_phases
+from controllers.extrema import acceleration_bound, phase_position_range, position_range_bound, profile_phases
 from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
 _BOUND_SLACK = 1e-6
+#: Equal pieces of a trajectory that `position_range_bound` bounds one by one.
+SEGMENTS = 2
 #: `JointTiming._exact_ranges` when no degree of freedom needs the exact range.
 _NONE_CHECKED = (np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty(0), np.empty(0))
 #: Slack on position limits (rad or m) that a trajectory must keep to be taken before the next,
@@ -194,7 +196,7 @@ class JointTiming:
         """
         target = self.check_target(target)
         trajectory = Trajectory(self.n)
-        start = tuple(np.asarray(x, dtype=np.float64).tolist() for x in (state.q, state.v, state.a))
+        start = [np.asarray(x, dtype=np.float64).tolist() for x in (state.q, state.v, state.a)]
         self._solve(trajectory, start, target.tolist(), self.stream_velocity(state.command, target).tolist())
         return CyclePlan(trajectory=trajectory, period=self._cycle_end, target=target)
 
@@ -213,31 +215,30 @@ class JointTiming:
         from its new end state. Every cycle so gets the plan that cycle-by-cycle planning gives.
         """
         previous = np.concatenate((state.command[None, :], targets[:-1]))
-        stream = self.stream_velocity(previous, targets).tolist()
-        goals = targets.tolist()
+        goals, speeds = targets.tolist(), self.stream_velocity(previous, targets).tolist()
         k = len(goals)
         while len(self._scratch) < k:
             self._scratch.append(Trajectory(self.n))
         inp = self._input
-        end = tuple(np.asarray(x, dtype=np.float64).tolist() for x in (state.q, state.v, state.a))
+        end = [np.asarray(x, dtype=np.float64).tolist() for x in (state.q, state.v, state.a)]
         first = 0
         while first < k:
-            starts, ends, durations, failure = [], [], [], None
+            starts, samples, durations, failure = [], [], [], None
             inp.synchronization = Synchronization.Time
             for i in range(first, k):
                 trajectory = self._scratch[i]
                 inp.current_position, inp.current_velocity, inp.current_acceleration = end
                 inp.target_position = goals[i]
-                inp.target_velocity = stream[i]
+                inp.target_velocity = speeds[i]
                 try:
                     self._calculate(trajectory, goals[i])
                 except TrajectoryError as error:  # raised below unless an earlier cycle is replanned
                     failure = error
                     break
                 starts.append(end)
-                durations.append(self._add_ends(ends, end, trajectory))
+                durations.append(self._sample(samples, end, trajectory))
                 end = trajectory.at_time(self._cycle_end)
-            checked = self._exact_ranges(self._scratch[first:], ends, durations)
+            checked = self._exact_ranges(self._scratch[first:], samples, durations)
             rejected = self._first_outside(*checked, PREFERRED_SLACK)
             if rejected is None:
                 if failure is not None:
@@ -245,11 +246,11 @@ class JointTiming:
                 break
             cycle = first + rejected
             trajectory = self._scratch[cycle]
-            self._solve(trajectory, starts[rejected], goals[cycle], stream[cycle], first_attempt=1)
+            self._solve(trajectory, starts[rejected], goals[cycle], speeds[cycle], first_attempt=1)
             end = trajectory.at_time(self._cycle_end)
             first = cycle + 1
-        q, v, a = end
-        return ServoState(q=np.array(q), v=np.array(v), a=np.array(a), command=targets[-1].copy())
+        q, v, a = (np.array(x, dtype=np.float64) for x in end)
+        return ServoState(q=q, v=v, a=a, command=targets[-1].copy())
 
     def _calculate(self, trajectory: Trajectory, target: list[float]) -> None:
         """Fill `trajectory` from the current input parameters, or raise TrajectoryError."""
@@ -260,28 +261,30 @@ class JointTiming:
             )
 
     @staticmethod
-    def _add_ends(ends: list[float], start: tuple, trajectory: Trajectory) -> float:
-        """Append to `ends` what `position_range_bound` needs of a trajectory from `start`
-        (q, v, a): q, v, a there and q, v at its end, 5 n numbers; return its duration (s)."""
+    def _sample(samples: list[float], start: list[list[float]], trajectory: Trajectory) -> float:
+        """Append to `samples` what `position_range_bound` needs of a trajectory from `start`
+        [q, v, a]: q and v at SEGMENTS + 1 equally spaced times from its start to its end, then
+        a at its start, (2 SEGMENTS + 3) n numbers. Return its duration (s)."""
         duration = trajectory.duration
-        q, v, _ = trajectory.at_time(duration)
-        ends += start[0]
-        ends += start[1]
-        ends += start[2]
-        ends += q
-        ends += v
+        samples += start[0]
+        samples += start[1]
+        for i in range(1, SEGMENTS + 1):
+            q, v, _ = trajectory.at_time(duration * (i / SEGMENTS))
+            samples += q
+            samples += v
+        samples += start[2]
         return duration
 
     def _solve(
         self,
         trajectory: Trajectory,
-        start: tuple,
+        start: list[list[float]],
         target: list[float],
         stream_velocity: list[float],
         *,
         first_attempt: int = 0,
     ) -> None:
-        """Fill `trajectory` with the cycle's Ruckig trajectory from `start` (q, v, a), checked
+        """Fill `trajectory` with the cycle's Ruckig trajectory from `start` [q, v, a], checked
         against the limits: toward the target at its stream velocity, time-synchronized; if that
         leaves the limits, at rest; if that still does (a synchronized degree of freedom slowed
         down to the others' duration can wander past a target at a limit), at rest with every
@@ -300,9 +303,9 @@ class JointTiming:
             inp.target_velocity = target_velocity
             inp.synchronization = synchronization
             self._calculate(trajectory, target)
-            ends: list[float] = []
-            duration = self._add_ends(ends, start, trajectory)
-            checked = self._exact_ranges([trajectory], ends, [duration])
+            samples: list[float] = []
+            duration = self._sample(samples, start, trajectory)
+            checked = self._exact_ranges([trajectory], samples, [duration])
             if self._first_outside(*checked, PREFERRED_SLACK) is None:
                 return
         if self._first_outside(*checked, POSITION_SLACK) is None:  # at rest, unsynchronized: round-off only
@@ -313,29 +316,38 @@ class JointTiming:
         )
 
     def _exact_ranges(
-        self, trajectories: list[Trajectory], ends: list[float], durations: list[float]
+        self, trajectories: list[Trajectory], samples: list[float], durations: list[float]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The exact position ranges of the degrees of freedom that could reach a limit.
+        """The exact position ranges of the degrees of freedom that could reach a limit within
+        the first len(durations) trajectories.
 
-        `position_range_bound` decides from the trajectories' end states (`ends`, from
-        `_add_ends`, for the first len(durations) trajectories) which degrees of freedom could;
-        only those get the exact range of their jerk profiles, all in one computation (every one
-        of them when `exact_everywhere`).
+        `position_range_bound` decides which could, from each trajectory's states at SEGMENTS + 1
+        equally spaced times (`samples`, from `_sample`, one trajectory after another); only
+        those get the exact range of their jerk profiles, all in one computation (every degree of
+        freedom of every trajectory when `exact_everywhere`).
+
+        Args:
+            durations: the trajectories' durations (s).
 
         Returns:
-            cycles, dofs: (m,) the index in `trajectories` and the degree of freedom of each one
+            cycles, dofs: the index in `trajectories` and the degree of freedom of each one
                 checked, in order of trajectory, then degree of freedom.
-            low, high: (m,) their exact ranges.
+            low, high: their exact ranges.
         """
+        count, n = len(durations), self.n
         if self._exact_everywhere:
-            near = np.ones((len(durations), self.n), dtype=bool)
+            near = np.ones((count, n), dtype=bool)
         else:
-            states = np.array(ends).reshape(len(durations), 5, self.n).transpose(1, 0, 2)
-            low, high = position_range_bound(*states, np.array(durations)[:, None], self._a_max)
-            near = (low >= self._q_min) & (high <= self._q_max)
-            if near.all():
+            data = np.fromiter(samples, np.float64, len(samples)).reshape(count, 2 * SEGMENTS + 3, n)
+            low, high = position_range_bound(
+                data[:, :-1].reshape(count, SEGMENTS + 1, 2, n),
+                np.array(durations) * (1.0 / SEGMENTS),
+                acceleration_bound(data[:, -1], self._a_max),
+            )
+            inside = (low >= self._q_min) & (high <= self._q_max)
+            if inside.all():
                 return _NONE_CHECKED
-            near = ~near
+            near = ~inside
         cycles, dofs = np.nonzero(near)
         groups: dict[int, list[int]] = {}
         for cycle, dof in zip(cycles.tolist(), dofs.tolist()):
