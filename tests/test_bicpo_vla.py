@@ -550,3 +550,17 @@ def test_the_mamba_block_convolves_causally_with_its_conv_weights():
     changed = x.clone()
     changed[:, 4:] += 1.0
     assert torch.equal(block._causal_conv(changed)[:, :4], block._causal_conv(x)[:, :4])  # no look-ahead
+
+
+def test_each_distinct_instruction_is_encoded_once_and_read_by_every_sample_that_has_it():
+    model = make_model()
+    ids = torch.tensor([[3, 4, 5, 0], [6, 7, 0, 0], [3, 4, 5, 0], [3, 4, 5, 0]])
+    mask = ids != 0
+    mask[3, 2] = False  # the same ids under another mask are another instruction
+    calls = []
+    model.language.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+    with torch.no_grad():
+        got = model._language(ids, mask)
+        want = model.language_norm(model.W_l(model.language(ids, mask)))
+    assert calls == [3, 4]
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)

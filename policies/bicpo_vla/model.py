@@ -104,8 +104,7 @@ class BicpoVLA(ChunkPolicy):
         visual, visual_mask = self._visual(batch)
         pooled = language = None
         if self.language is not None:
-            features = self.language(batch.instruction, batch.instruction_mask)
-            language = self.language_norm(self.W_l(features))  # eq:visual_query: L_b = LN(L W_l)
+            language = self._language(batch.instruction, batch.instruction_mask)
             pooled = masked_mean(language, batch.instruction_mask)
             if self.router is not None:
                 visual = self.router(visual, language, batch.instruction_mask)  # eq:visual_query
@@ -138,6 +137,14 @@ class BicpoVLA(ChunkPolicy):
             handoff=g,
         )
         return condition, read
+
+    def _language(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """L_b = LN(L W_l) (B, L, d) of the instructions ids (B, L) with mask (B, L), encoded
+        once per distinct instruction of the batch (a suite has a few dozen)."""
+        distinct, rows = torch.unique(torch.cat([ids, mask.long()], dim=1), dim=0, return_inverse=True)
+        width = ids.shape[1]
+        features = self.language(distinct[:, :width], distinct[:, width:].bool())
+        return self.language_norm(self.W_l(features))[rows]  # eq:visual_query: L_b = LN(L W_l)
 
     def _visual(self, batch: PolicyBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Visual tokens (B, T, N', d) and mask (B, T, N'); padded inputs are zeroed first. Object
