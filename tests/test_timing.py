@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controllers.errors import InvalidStateError, InvalidTargetError
+from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError
 from controllers.timing import POSITION_SLACK, JointTiming, ServoState
 
 
@@ -127,3 +127,67 @@ def test_a_gripper_resting_on_its_limit_is_planned_despite_ruckig_round_off(timi
     q_ref, _, _ = timing.setpoints(plan)
     assert np.all(q_ref >= spec.position_min - POSITION_SLACK) and np.all(q_ref <= spec.position_max + POSITION_SLACK)
     assert POSITION_SLACK <= 1e-6  # round-off, far below any joint encoder's resolution
+
+
+def _outcome(fn):
+    """The servo state (its bytes) that fn() returns, or the TrajectoryError it raises."""
+    try:
+        state = fn()
+    except TrajectoryError as error:
+        return str(error)
+    return state.vector().tobytes()
+
+
+def _near_limit_stream(spec, rng, k):
+    """A moving state near the limits (any acceleration) and k targets pushed into them."""
+    width = spec.position_max - spec.position_min
+    side = rng.choice([-1.0, 1.0], spec.n)
+    limit = np.where(side > 0, spec.position_max, spec.position_min)
+    q = limit - side * rng.uniform(0.0, 0.06, spec.n) * width
+    v = side * rng.uniform(-0.3, 0.6, spec.n) * spec.velocity_max
+    a = rng.uniform(-1.0, 1.0, spec.n) * spec.acceleration_max * (rng.random() < 0.5)
+    command = np.clip(q + v * spec.control_period, spec.position_min, spec.position_max)
+    steps = side * rng.uniform(-0.6, 0.8, (k, spec.n)) * spec.velocity_max * spec.control_period
+    targets = np.clip(command + np.cumsum(steps, axis=0), spec.position_min, spec.position_max)
+    return ServoState(q=q, v=v, a=a, command=command), targets
+
+
+class _CountingTiming(JointTiming):
+    """Counts the cycles that run_checked plans again after checking its first attempts."""
+
+    replanned = 0
+
+    def _solve(self, *args, first_attempt=0, **kwargs):
+        type(self).replanned += first_attempt == 1
+        return super()._solve(*args, first_attempt=first_attempt, **kwargs)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_range_bound_changes_no_plan(robot, seed):
+    """The bound only skips exact checks: with the exact range of every degree of freedom, and
+    cycle by cycle with `plan`, every stream ends in the same state, bit for bit, or raises the
+    same error; and single plans are the same trajectories."""
+    spec = robot.spec
+    fast, exact = _CountingTiming(spec), JointTiming(spec, exact_everywhere=True)
+    rng = np.random.default_rng(seed)
+    _CountingTiming.replanned = 0
+    for _ in range(60):
+        state, targets = _near_limit_stream(spec, rng, int(rng.integers(1, 9)))
+
+        def cycle_by_cycle():
+            current = state
+            for target in targets:
+                current = exact.plan(current, target).end_state()
+            return current
+
+        outcome = _outcome(lambda: fast.run_checked(state, targets))
+        assert outcome == _outcome(lambda: exact.run_checked(state, targets))
+        assert outcome == _outcome(cycle_by_cycle)
+        try:
+            plans = [timing.plan(state, targets[0]).trajectory for timing in (fast, exact)]
+        except TrajectoryError:
+            continue
+        times = np.linspace(0.0, plans[0].duration, 25)
+        samples = [np.array([plan.at_time(t) for t in times]).tobytes() for plan in plans]
+        assert plans[0].duration == plans[1].duration and samples[0] == samples[1]
+    assert _CountingTiming.replanned > 0  # some first attempts left the limits mid-stream

@@ -1,0 +1,167 @@
+"""The position range of Ruckig trajectories against dense sampling: the exact range contains every
+sample, and where the cheap bound keeps a degree of freedom inside a limit, no sample crosses it.
+
+The trajectories are raw Ruckig output (not filtered by JointTiming), from states near the
+limits, moving toward them at any speed up to v_max and any acceleration up to a_max (some at
+both, which Ruckig meets with a braking pre-phase), toward targets on or near the limits, with
+each of JointTiming's three attempts (stream velocity synchronized, at rest, at rest
+unsynchronized): overshooting trajectories included.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from ruckig import InputParameter, Ruckig, Synchronization, Trajectory
+
+from controllers.extrema import (
+    acceleration_bound,
+    phase_position_range,
+    position_range_bound,
+    profile_phases,
+    trajectory_position_range,
+)
+from controllers.timing import SEGMENTS, JointTiming
+
+#: Dense samples per trajectory.
+SAMPLES = 1500
+
+
+def _raw_trajectory(spec, rng, gap, speed, accel, target_gap, upper, attempt, extreme):
+    """A Ruckig trajectory from a state near a limit, and that state (q, v, a), each (n,)."""
+    q_min, q_max = spec.position_min, spec.position_max
+    direction = 1.0 if upper else -1.0
+    limit = q_max if upper else q_min
+    width = q_max - q_min
+    q = np.clip(limit - direction * gap * width * rng.uniform(0.2, 1.0, spec.n), q_min, q_max)
+    v = direction * speed * spec.velocity_max * rng.uniform(0.5, 1.0, spec.n)
+    a = accel * spec.acceleration_max * rng.uniform(-1.0, 1.0, spec.n)
+    if extreme:  # at both limits at once: Ruckig's braking pre-phase
+        v = direction * spec.velocity_max
+        a = direction * spec.acceleration_max
+    target = np.clip(limit - direction * target_gap * width * rng.uniform(0.0, 1.0, spec.n), q_min, q_max)
+    timing = JointTiming(spec)
+    previous = np.clip(target - direction * spec.velocity_max * spec.control_period, q_min, q_max)
+    stream = timing.stream_velocity(previous, target)
+    otg, inp, trajectory = Ruckig(spec.n), InputParameter(spec.n), Trajectory(spec.n)
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = spec.velocity_max, spec.acceleration_max, spec.jerk_max
+    inp.minimum_duration = spec.control_period
+    inp.current_position, inp.current_velocity, inp.current_acceleration = q, v, a
+    inp.target_position, inp.target_acceleration = target, np.zeros(spec.n)
+    inp.target_velocity = stream if attempt == 0 else np.zeros(spec.n)
+    inp.synchronization = Synchronization.No if attempt == 2 else Synchronization.Time
+    otg.calculate(inp, trajectory)
+    return trajectory, (q, v, a)
+
+
+def _dense(trajectory: Trajectory) -> np.ndarray:
+    """Positions (SAMPLES, n) at evenly spaced times over the whole trajectory."""
+    return np.array([trajectory.at_time(t)[0] for t in np.linspace(0.0, trajectory.duration, SAMPLES)])
+
+
+def _bound(trajectory: Trajectory, a0: np.ndarray, a_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """position_range_bound from SEGMENTS + 1 states, as JointTiming asks it."""
+    duration = trajectory.duration
+    states = [trajectory.at_time(duration * (i / SEGMENTS))[:2] for i in range(SEGMENTS + 1)]
+    samples = np.array(states)[None]  # (1, SEGMENTS + 1, 2, n)
+    step = np.array([duration]) * (1.0 / SEGMENTS)
+    low, high = position_range_bound(samples, step, acceleration_bound(a0[None], a_max))
+    return low[0], high[0]
+
+
+near_limit_states = dict(
+    seed=st.integers(0, 2**32 - 1),
+    gap=st.floats(0.0, 0.05),
+    speed=st.floats(0.0, 1.0),
+    accel=st.floats(0.0, 1.0),
+    target_gap=st.floats(0.0, 0.05),
+    upper=st.booleans(),
+    attempt=st.integers(0, 2),
+    extreme=st.booleans(),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(**near_limit_states)
+def test_range_and_bound_against_dense_samples(robot, seed, gap, speed, accel, target_gap, upper, attempt, extreme):
+    spec = robot.spec
+    trajectory, (_, _, a0) = _raw_trajectory(
+        spec, np.random.default_rng(seed), gap, speed, accel, target_gap, upper, attempt, extreme
+    )
+    dense = _dense(trajectory)
+    low, high = trajectory_position_range(trajectory)
+    # the exact range contains every sample
+    assert np.all(dense >= low - 1e-9) and np.all(dense <= high + 1e-9)
+    bound_low, bound_high = _bound(trajectory, a0, spec.acceleration_max)
+    # the bound contains the exact range (round-off aside) ...
+    assert np.all(bound_low <= low + 1e-12) and np.all(high <= bound_high + 1e-12)
+    # ... so where it keeps a degree of freedom inside a limit, no sample crosses that limit
+    above = dense > spec.position_max + 1e-12
+    below = dense < spec.position_min - 1e-12
+    assert not np.any(above[:, bound_high <= spec.position_max])
+    assert not np.any(below[:, bound_low >= spec.position_min])
+
+
+@settings(max_examples=100, deadline=None)
+@given(**near_limit_states)
+def test_profiles_keep_the_acceleration_bound(robot, seed, gap, speed, accel, target_gap, upper, attempt, extreme):
+    """The bound's premise, read off the jerk profiles: |a| <= max(a_max, |a0|) (1 + A_SLACK) at
+    every phase boundary (a is linear within a phase)."""
+    spec = robot.spec
+    trajectory, (_, _, a0) = _raw_trajectory(
+        spec, np.random.default_rng(seed), gap, speed, accel, target_gap, upper, attempt, extreme
+    )
+    phases = profile_phases([(trajectory, range(spec.n))])  # (n, 5, PHASES)
+    start, jerk, duration = phases[:, 2], phases[:, 3], phases[:, 4]
+    bound = acceleration_bound(a0, spec.acceleration_max)[:, None]
+    assert np.all(np.abs(start) <= bound) and np.all(np.abs(start + jerk * duration) <= bound)
+
+
+def _reference_range(phases: np.ndarray) -> tuple[list[float], list[float]]:
+    """The candidates of `phase_position_range`, one phase at a time in plain Python."""
+    lows, highs = [], []
+    for row in phases:
+        values = []
+        for p0, v0, a0, jerk, duration in zip(*row):
+            times = [0.0, duration]
+            if abs(jerk) > 1e-12:
+                discriminant = a0 * a0 - 2.0 * jerk * v0
+                if discriminant >= 0.0:
+                    root = math.sqrt(discriminant)
+                    times += [(-a0 + root) / jerk, (-a0 - root) / jerk]
+            elif abs(a0) > 1e-12:
+                times.append(-v0 / a0)
+            values += [p0 + t * (v0 + t * (a0 / 2.0 + t * jerk / 6.0)) for t in times if 0.0 <= t <= duration]
+        lows.append(min(values))
+        highs.append(max(values))
+    return lows, highs
+
+
+@settings(max_examples=60, deadline=None)
+@given(**near_limit_states)
+def test_vectorized_range_equals_the_phase_by_phase_one(robot, seed, gap, speed, accel, target_gap, upper, attempt, extreme):
+    """Bit for bit, over several trajectories and degrees of freedom at once, in any selection."""
+    spec = robot.spec
+    rng = np.random.default_rng(seed)
+    trajectories = [
+        _raw_trajectory(spec, rng, gap, speed, accel, target_gap, upper, attempt, extreme)[0] for _ in range(2)
+    ]
+    selection = [(trajectories[0], [spec.n - 1, 0]), (trajectories[1], range(spec.n))]
+    phases = profile_phases(selection)
+    low, high = phase_position_range(phases)
+    reference_low, reference_high = _reference_range(phases)
+    np.testing.assert_array_equal(low, reference_low)
+    np.testing.assert_array_equal(high, reference_high)
+    single_low, single_high = trajectory_position_range(trajectories[1])
+    np.testing.assert_array_equal(low[2:], single_low)
+    np.testing.assert_array_equal(high[2:], single_high)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_broken_premise_is_left_to_the_exact_check(sign):
+    """Velocities that change faster than the acceleration bound allows get no bound."""
+    samples = np.array([[[[0.0], [0.0]], [[0.0], [sign * 2.0]]]])  # v jumps by 2 in 0.1 s at |a| <= 10
+    low, high = position_range_bound(samples, np.array([0.1]), np.array([[10.0]]))
+    assert low[0, 0] == -np.inf and high[0, 0] == np.inf
