@@ -10,7 +10,8 @@ variants interleaved (the machine may be shared), the mean of the per-request me
 - exact: the same with the exact range of every degree of freedom (`exact_everywhere`);
 - baseline: the same rollout on `controllers.timing` and `controllers.extrema` as they were at the
   git commit `--baseline` (the last one before the bound; "-" to skip);
-- MuJoCo sim: the servo executing the same k cycles (its planning included);
+- MuJoCo sim: the servo executing the same k cycles (its planning included), and "baseline sim"
+  the same servo planning with the baseline's `JointTiming`;
 - FK: one `Robot.fk_with_velocity` call.
 
 Streams: "smooth", from rest, commands moving at 30% of v_max in a fixed random direction (what
@@ -106,8 +107,8 @@ def main() -> None:
     old_timing = None if args.baseline == "-" else baseline_timing(args.baseline)
     print(f"machine: {platform.machine()} {platform.processor() or ''}, python {platform.python_version()}")
     print(f"{args.requests} requests x {args.repeats} repeats, k = {args.k}; times: mean of per-request medians")
-    header = f"{'robot':6s} {'stream':7s} {'rollout':>8s} {'exact':>8s} {'baseline':>9s} {'MuJoCo sim':>11s}"
-    header += f" {'sim/rollout':>12s} {'sim/baseline':>13s} {'exact/rollout':>14s} {'baseline/rollout':>17s} {'FK':>7s}"
+    header = f"{'robot':6s} {'stream':7s} {'rollout':>8s} {'exact':>8s} {'baseline':>9s} {'sim':>8s} {'base sim':>9s}"
+    header += f" {'sim/rollout':>12s} {'exact/rollout':>14s} {'baseline/rollout':>17s} {'base sim/baseline':>18s} {'FK':>7s}"
     print(header)
     for name in robots.available_robots():
         robot = robots.load_robot(name)
@@ -116,12 +117,15 @@ def main() -> None:
         if old_timing is not None:
             variants["baseline"] = HandoffRollout(robot)
             variants["baseline"].timing = old_timing(robot.spec)
-        servo = MujocoServo(robot)
+        servos = {"sim": MujocoServo(robot)}
+        if old_timing is not None:
+            servos["base sim"] = MujocoServo(robot)
+            servos["base sim"].timing = old_timing(robot.spec)
         for stream in STREAMS:
             rng = np.random.default_rng(0)
-            means = {key: [] for key in (*variants, "sim", "fk")}
+            means = {key: [] for key in (*variants, *servos, "fk")}
             refused = 0
-            while len(means["sim"]) < args.requests:
+            while len(means["fk"]) < args.requests:
                 state, commands = request(robot, stream, args.k, rng)
                 try:
                     ends = [variant.roll(state, commands).handoff for variant in variants.values()]
@@ -131,7 +135,7 @@ def main() -> None:
                 if any(end.vector().tobytes() != ends[0].vector().tobytes() for end in ends):
                     raise AssertionError(f"{name} {stream}: the rollout variants disagree")
 
-                def simulate():
+                def simulate(servo):
                     servo.reset(state.q, state.v, state.command)
                     for command in commands:
                         servo.execute(command)
@@ -143,15 +147,17 @@ def main() -> None:
                     for key, variant in order:
                         samples[key].append(timed(lambda: variant.roll(state, commands)))
                     if repeat % 5 == 0:
-                        samples["sim"].append(timed(simulate))
+                        for key, servo in servos.items():
+                            samples[key].append(timed(lambda: simulate(servo)))
                     samples["fk"].append(timed(lambda: robot.fk_with_velocity(state.q, state.v)))
                 for key, values in samples.items():
                     means[key].append(np.median(values))
             t = {key: float(np.mean(values)) for key, values in means.items()}
-            base = t.get("baseline", np.nan)
+            base, base_sim = t.get("baseline", np.nan), t.get("base sim", np.nan)
             line = f"{name:6s} {stream:7s} {t['rollout'] * 1e6:6.0f}us {t['exact'] * 1e6:6.0f}us {base * 1e6:7.0f}us"
-            line += f" {t['sim'] * 1e3:9.2f}ms {t['sim'] / t['rollout']:11.1f}x {t['sim'] / base:12.1f}x"
-            line += f" {t['exact'] / t['rollout']:13.2f}x {base / t['rollout']:16.2f}x {t['fk'] * 1e6:5.1f}us"
+            line += f" {t['sim'] * 1e3:6.2f}ms {base_sim * 1e3:7.2f}ms {t['sim'] / t['rollout']:11.1f}x"
+            line += f" {t['exact'] / t['rollout']:13.2f}x {base / t['rollout']:16.2f}x {base_sim / base:17.1f}x"
+            line += f" {t['fk'] * 1e6:5.1f}us"
             print(line + (f"  ({refused} refused requests redrawn)" if refused else ""))
 
 
