@@ -2,18 +2,16 @@
 
 Ruckig's free edition's own `Trajectory.position_extrema` misses extrema of some profiles
 (pantor/ruckig#215, fixed only in the Pro edition): it reported 1.7569 rad for a Panda trajectory
-that reaches 1.8815 rad, past the 1.7628 rad limit (its `Profile::get_position_extrema` looks
-for zeros of the velocity only in phases with jerk, not in those of constant acceleration). Do not
-trust it. The exact range here comes
-from the trajectory's piecewise-constant-jerk profiles themselves: within each phase,
-p(t) = p0 + v0 t + a0 t^2 / 2 + j t^3 / 6, whose extrema are at the phase's ends or where
-v(t) = v0 + a0 t + j t^2 / 2 = 0.
+that reaches 1.8815 rad, past the 1.7628 rad limit (its `Profile::get_position_extrema` looks for
+zeros of the velocity only in phases with jerk, not in those of constant acceleration). Do not
+trust it. The exact range here comes from the trajectory's piecewise-constant-jerk profiles
+themselves: within each phase, p(t) = p0 + v0 t + a0 t^2 / 2 + j t^3 / 6, whose extrema are at the
+phase's ends or where v(t) = v0 + a0 t + j t^2 / 2 = 0.
 
-Copying the profiles out of Ruckig costs more than the arithmetic, so a caller first bounds the
-range with `position_range_bound` from a few states of the trajectory that `Trajectory.at_time`
-gives for all degrees of freedom at once (its two ends, then, where that is not enough, a few
-states in between), and computes the exact range only for the degrees of freedom whose bound
-still reaches a limit.
+Copying the profiles out of Ruckig costs more than that arithmetic, so a caller first bounds the
+range with `position_range_bound`, from a few states of the trajectory that `Trajectory.at_time`
+gives for all degrees of freedom at once, and computes the exact range only for the degrees of
+freedom whose bound reaches a limit.
 
 Why the bound holds. Every phase of a Ruckig position trajectory keeps |a| <= max(a_max, |a0|),
 a0 its initial acceleration: the braking pre-phase ramps an initial acceleration beyond a_max down
@@ -29,13 +27,13 @@ them, v0 - A t <= v(t) <= v0 + A t and vf - A (D - t) <= v(t) <= vf + A (D - t),
 
 F - G is linear in t with slope v0 - vf + A D > 0 (the velocity cannot change by more than A D),
 so it changes sign once, at t*; below t* the smaller of the two convex functions is F, above it
-G, and a convex function peaks at an end of an interval: max p <= max(p0, pf, F(clip(t*, 0, D))).
-Where t* lies outside [0, D], max(p0, pf) alone bounds p, so max(p0, pf, F(t*)) bounds it for
-every t*. The lower bound is the mirror image. The excursion beyond the ends is about A D^2 / 8,
-so splitting a trajectory into S pieces between states sampled with `at_time` divides it by S^2. The bound does not use v_max: Ruckig's profile may exceed it at the start
-when both v0 and a0 are high. Its round-off (about 1e-15 rad) lies far inside the slack that the
-exact check allows beyond a limit, so a degree of freedom the bound keeps inside a limit also
-passes the exact check.
+G, and a convex function peaks at an end of an interval: max p <= max(p0, pf, F(t*)) when t* lies
+in [0, D], and max p <= max(p0, pf) when it does not: max(p0, pf, F(t*)) bounds p either way.
+The lower bound is the mirror image. The excursion beyond the ends is about A D^2 / 8, so
+splitting a trajectory into S pieces between states sampled with `at_time` divides it by S^2.
+The bound does not use v_max: Ruckig's profile may exceed it at the start when both v0 and a0
+are high. Its round-off (about 1e-15 rad) lies far inside the slack that the exact check allows
+beyond a limit, so a degree of freedom the bound keeps inside a limit also passes the exact check.
 """
 
 from __future__ import annotations
@@ -76,7 +74,7 @@ def position_range_bound(
         on some piece (Ruckig broke its own acceleration limit) gets (-inf, inf), so that the
         caller checks it exactly.
     """
-    # the upper bound of x and of -x at once: leading axis (2,), the second mirrored
+    # the upper bounds of x and of -x at once, on a leading axis of length 2
     mirrored = samples * _MIRROR.reshape((2,) + (1,) * samples.ndim)
     p0, v0 = mirrored[..., :-1, 0, :], mirrored[..., :-1, 1, :]
     pf, vf = mirrored[..., 1:, 0, :], mirrored[..., 1:, 1, :]
@@ -85,7 +83,7 @@ def position_range_bound(
     swing = accel * h
     half = swing * h * 0.5
     slope = v0 - vf + swing  # of F - G, positive when the premise holds
-    # t* where F = G; outside [0, h] the bound is max(p0, pf), below max(p0, pf, F(t*)) there
+    # t* where F = G: max(p0, pf, F(t*)) bounds p whether t* lies in [0, h] or not
     t = (pf - p0 - vf * h + half) / slope
     top = np.maximum(np.maximum(p0, pf), p0 + t * (v0 + t * (accel * 0.5))).max(axis=-2)
     holds = (slope > 0.0).all(axis=(0, -2))
