@@ -10,12 +10,16 @@ and the table gives the median over chunks, per chunk and per waypoint, with the
 ratio. Tracking: median and 95th percentile of the per-waypoint position and orientation
 residuals, over all waypoints of all chunks (daqp). Stress: chunks whose targets lie 0.5 m below
 the seed's end-effector poses (into the table, unreachable): every waypoint spends all its
-iterations and collision avoidance is active; median time per chunk (daqp).
+iterations and collision avoidance is active; median time per chunk (daqp). Self-collision: the
+same chunks mapped by daqp without the spec's self-collision groups (only the table and, on ALOHA,
+the other arm), and the ratio of the full IK's time to that one's: what checking the robot's own
+body costs.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import time
 
@@ -23,11 +27,18 @@ import numpy as np
 
 import robots
 from controllers.ik import ChunkIK, IKConfig, task_space_chunk
+from robots.model import Robot
+
+
+def without_self_collision(robot: Robot) -> Robot:
+    """The robot with its spec's self-collision groups dropped (those named "... self ...")."""
+    groups = tuple(g for g in robot.spec.collision_groups if "self" not in g.name)
+    return Robot(dataclasses.replace(robot.spec, collision_groups=groups))
 
 
 def reachable_chunks(ik: ChunkIK, rng: np.random.Generator, count: int, horizon: int, speed: float):
     """`count` (task-space chunk (H, d_a), seed (n,)) pairs from random walks that keep every
-    checked pair 1 cm beyond the distance the QP keeps (min_distance + collision_margin)."""
+    checked pair 5 mm beyond the distance the QP keeps (min_distance + collision_margin)."""
     spec = ik.spec
     step = spec.velocity_max * spec.control_period
     width = spec.position_max - spec.position_min
@@ -36,9 +47,9 @@ def reachable_chunks(ik: ChunkIK, rng: np.random.Generator, count: int, horizon:
         seed = np.clip(spec.home + rng.uniform(-0.15, 0.15, spec.n) * width, spec.position_min, spec.position_max)
         walk = seed + np.cumsum(rng.uniform(-speed, speed, (horizon, spec.n)) * step, axis=0)
         walk = np.clip(walk, spec.position_min, spec.position_max)
-        clearance = ik.config.min_distance + ik.config.collision_margin + 0.01
+        clearance = ik.config.min_distance + ik.config.collision_margin + 0.005
         if min(ik.collision_distance(q) for q in (seed, *walk)) < clearance:
-            continue  # the walk must clear the distance that the QP keeps, by 1 cm
+            continue  # the walk must clear the distance that the QP keeps, by 5 mm
         chunks.append((task_space_chunk(ik.robot, walk), seed))
     return chunks
 
@@ -73,12 +84,13 @@ def main() -> None:
     print(f"machine: {platform.machine()} {platform.processor() or ''}, python {platform.python_version()}")
     print(f"chunks of H = {args.horizon}, joint steps up to {args.speed} v_max T; times: median over chunks")
     columns = ("daqp chunk", "daqp wp", "osqp chunk", "osqp wp", "osqp/daqp", "iter", "pos med", "pos p95",
-               "rot med", "rot p95", "valid", "stress")  # fmt: skip
-    widths = (11, 9, 11, 9, 10, 5, 9, 9, 9, 9, 6, 8)
+               "rot med", "rot p95", "valid", "stress", "no-self", "self/no-self")  # fmt: skip
+    widths = (11, 9, 11, 9, 10, 5, 9, 9, 9, 9, 6, 8, 9, 12)
     print(f"{'robot':6s} " + " ".join(f"{c:>{w}s}" for c, w in zip(columns, widths)))
     for name in robots.available_robots():
         robot = robots.load_robot(name)
         solvers = {solver: ChunkIK(robot, IKConfig(solver=solver)) for solver in ("daqp", "osqp")}
+        solvers["no-self"] = ChunkIK(without_self_collision(robot), IKConfig(solver="daqp"))
         chunks = reachable_chunks(solvers["daqp"], np.random.default_rng(0), args.chunks, args.horizon, args.speed)
         times = {solver: [] for solver in solvers}
         reports, valid = [], 0
@@ -89,7 +101,7 @@ def main() -> None:
                 if solver == "daqp":
                     reports.extend(result.reports)
                     valid += result.valid
-        daqp_t, osqp_t = (float(np.median(times[s])) for s in ("daqp", "osqp"))
+        daqp_t, osqp_t, no_self_t = (float(np.median(times[s])) for s in ("daqp", "osqp", "no-self"))
         stress = stress_chunks(solvers["daqp"], chunks)
         stress_t = float(np.median([_fastest(solvers["daqp"], c, s, args.repeats)[0] for c, s in stress]))
         position = np.array([r.position_residual for r in reports])
@@ -101,7 +113,8 @@ def main() -> None:
             f"{osqp_t * 1e3:9.2f}ms {osqp_t / h * 1e6:7.0f}us "
             f"{osqp_t / daqp_t:9.1f}x {iterations:5.2f} {np.median(position) * 1e3:7.4f}mm "
             f"{np.percentile(position, 95) * 1e3:7.4f}mm {np.median(orientation) * 1e3:6.3f}mrad "
-            f"{np.percentile(orientation, 95) * 1e3:6.3f}mrad {valid:3d}/{len(chunks)} {stress_t * 1e3:6.2f}ms"
+            f"{np.percentile(orientation, 95) * 1e3:6.3f}mrad {valid:3d}/{len(chunks)} {stress_t * 1e3:6.2f}ms "
+            f"{no_self_t * 1e3:7.2f}ms {daqp_t / no_self_t:11.2f}x"
         )
 
 

@@ -95,7 +95,9 @@ def correction_episode(bundle_path: str | Path, seed: int, takeover: int, suite:
         sources.append(TakeoverSource(policy, lambda: make_expert(scene, task), takeover))
         return sources[-1]
 
-    mapper = ChunkIK(scene.robot, policy_ik_config(suite)).mapper(bundle.layout.action_space, accept_infeasible=True)
+    mapper = ChunkIK(scene.robot, policy_ik_config(suite), table=scene.table).mapper(
+        bundle.layout.action_space, accept_infeasible=True
+    )
     delays = RandomDelay(bundle.layout.delays, np.random.default_rng([seed, 1]))
     result = run_episode(scene, task, factory, mapper, delays, bundle.layout.stride, EXPERT_SECONDS[suite], rng,
                          record=True, seed=seed)  # fmt: skip

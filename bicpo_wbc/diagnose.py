@@ -112,7 +112,7 @@ def diagnose(bundle: Bundle, robot: str, *, episodes: int, seed: int = 0) -> Dia
     arms = task_space_layout(scene.robot.spec).arms
     positions = np.concatenate([np.arange(arm.offset, arm.offset + 3) for arm in arms])
     rows: dict = {"shadow": [], "shift": []}
-    expert_mapper = ChunkIK(scene.robot, ik_config(robot)).mapper("task")
+    expert_mapper = ChunkIK(scene.robot, ik_config(robot), table=scene.table).mapper("task")
     for i in range(episodes):
         rng = np.random.default_rng([seed, i])
         scene.reset(rng)
@@ -123,7 +123,9 @@ def diagnose(bundle: Bundle, robot: str, *, episodes: int, seed: int = 0) -> Dia
             return _Shadow(expert_factory()(scene, task, rng), policy, bundle, task.instruction, rows, positions)
 
         run_episode(scene, task, factory, expert_mapper, FixedDelay(4), bundle.layout.stride, POLICY_SECONDS[robot], rng)
-    mapper = ChunkIK(scene.robot, policy_ik_config(robot)).mapper(bundle.layout.action_space, accept_infeasible=True)
+    mapper = ChunkIK(scene.robot, policy_ik_config(robot), table=scene.table).mapper(
+        bundle.layout.action_space, accept_infeasible=True
+    )
     success, closest = [], []
     for i in range(episodes):
         rng = np.random.default_rng([seed, i])

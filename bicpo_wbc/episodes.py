@@ -263,7 +263,7 @@ def sample_task_of_kind(scene: Scene, rng: np.random.Generator, kind: str) -> Ta
 def _workbench(suite: str) -> tuple[Scene, ChunkMapper]:
     """A scene and the experts' IK mapper per suite, built once per process."""
     scene = make_scene(suite)
-    return scene, ChunkIK(scene.robot, ik_config(suite)).mapper("task")
+    return scene, ChunkIK(scene.robot, ik_config(suite), table=scene.table).mapper("task")
 
 
 #: Simulated time an expert gets per instruction, s.

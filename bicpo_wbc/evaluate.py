@@ -266,7 +266,7 @@ def _workbench(method: Method, robot: str, stamp: tuple[int, int]):
     if method.sampling_steps is not None and bundle.kind == "bicpo":
         bundle.policy.config = dataclasses.replace(bundle.policy.config, sampling_steps=method.sampling_steps)
     scene = make_scene(robot)
-    mapper = ChunkIK(scene.robot, policy_ik_config(robot)).mapper(
+    mapper = ChunkIK(scene.robot, policy_ik_config(robot), table=scene.table).mapper(
         bundle.layout.action_space, accept_infeasible=True
     )
     return bundle, MERGES[method.merge](), scene, mapper
@@ -421,7 +421,7 @@ def render_episode(method: Method, robot: str, *, delay: str, seed: int, path: P
 
     bundle = load_bundle(method.bundle, robot=robot)
     scene = make_scene(robot)
-    mapper = ChunkIK(scene.robot, policy_ik_config(robot)).mapper(
+    mapper = ChunkIK(scene.robot, policy_ik_config(robot), table=scene.table).mapper(
         bundle.layout.action_space, accept_infeasible=True
     )
     rng = np.random.default_rng([seed, 0])

@@ -19,8 +19,6 @@ _EXPORTS = {
     "rotation_to_6d": "controllers.ik",
     "task_space_chunk": "controllers.ik",
     "task_space_layout": "controllers.ik",
-    "COLLISION_GROUPS": "controllers.safety",
-    "DEFAULT_TABLES": "controllers.safety",
     "Clamp": "controllers.safety",
     "CollisionChecker": "controllers.safety",
     "IKConfigError": "controllers.safety",
@@ -28,8 +26,9 @@ _EXPORTS = {
     "InvalidSeedError": "controllers.safety",
     "NonFiniteInputError": "controllers.safety",
     "SafetyReport": "controllers.safety",
-    "TableSpec": "controllers.safety",
     "check_plan_within_limits": "controllers.safety",
+    "collision_model": "controllers.safety",
+    "resolve_groups": "controllers.safety",
     "trajectory_position_range": "controllers.extrema",
 }
 

@@ -16,8 +16,9 @@ the rolled handoff state q_{r+k}). Each waypoint takes up to `IKConfig.iteration
 differential IK with mink: a `FrameTask` per end effector, a `PostureTask` toward home (or the
 previous target), Levenberg-Marquardt damping; limits: the waypoint box, that is the position
 limits intersected with the velocity bound |q - q_prev| <= v_max T, and mink's collision
-avoidance on the checked pairs of `controllers.safety.COLLISION_GROUPS` (Panda: links and hand
-against the table; ALOHA: arm against arm, both against the table). `ChunkIK.project` is the
+avoidance on the checked pairs that the robot's spec declares (`[[collision]]` in its robot.toml:
+Panda: links, hand and fingers against the table and against each other; ALOHA: arm against
+arm, each against the table and against itself). `ChunkIK.project` is the
 joint-space mode: a posture task toward the requested joints, the same limits, so both action
 spaces pass through one safety layer. After each QP the arm is clamped into the box; after the
 waypoint its target is verified with `mj_geomDistance`, and a waypoint that comes closer than the
@@ -53,6 +54,7 @@ import qpsolvers
 import scipy.sparse
 from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
+from controllers.errors import ControllerError
 from controllers.safety import (
     Clamp,
     CollisionChecker,
@@ -61,14 +63,13 @@ from controllers.safety import (
     InvalidSeedError,
     NonFiniteInputError,
     SafetyReport,
-    TableSpec,
     collision_model,
     resolve_groups,
 )
 from controllers.timing import POSITION_SLACK
 from robots.errors import RobotSpecError
 from robots.model import Robot
-from robots.spec import RobotSpec
+from robots.spec import RobotSpec, TableSpec
 
 #: Task-space numbers per arm: position (3), 6D rotation (6), gripper (1).
 ARM_DIM = 10
@@ -213,6 +214,18 @@ def _where(mask: np.ndarray) -> str:
         return "the input"
     found = [tuple(int(i) for i in index) if len(index) > 1 else int(index[0]) for index in np.argwhere(mask)[:5]]
     return f"index {found[0]}" if len(found) == 1 else f"indices {found}"
+
+
+def _as_float64(values, what: str, error: type[ControllerError]) -> np.ndarray:
+    """`values` as a float64 array, or `error` naming what it is when it is not numeric (strings,
+    None, ragged sequences, complex numbers)."""
+    try:
+        array = np.asarray(values)
+        if array.dtype.kind not in "iuf":
+            raise TypeError(f"dtype {array.dtype}")
+        return array.astype(np.float64, copy=False)
+    except (TypeError, ValueError) as exc:
+        raise error(f"{what} is not an array of real numbers ({type(values).__name__}: {exc})") from None
 
 
 def rotation_angle(r_target: np.ndarray, r: np.ndarray) -> float:
@@ -415,7 +428,8 @@ class ChunkIK:
     Args:
         robot: the robot.
         config: IK parameters.
-        table: the table the arms work over; by default the robot's (`TableSpec.default`).
+        table: the table the arms work at; by default the robot spec's own `[table]` (a scene
+            passes its `Scene.table`, so that the IK checks the table the scene simulates).
     """
 
     def __init__(self, robot: Robot, config: IKConfig = IKConfig(), table: TableSpec | None = None):
@@ -423,7 +437,7 @@ class ChunkIK:
         self.spec = spec = robot.spec
         self.config = config
         self.layout = task_space_layout(spec)
-        self.table = TableSpec.default(spec.name) if table is None else table
+        self.table = spec.table if table is None else table
         self.model = collision_model(robot, self.table)
         self.configuration = mink.Configuration(self.model)
         self._idx = robot.joint_indices(self.model)
@@ -444,7 +458,7 @@ class ChunkIK:
         self._home_qpos = self._qpos(spec.home)
         self._collision = ActiveCollisionLimit(
             self.model,
-            resolve_groups(self.model, spec.name),
+            resolve_groups(self.model, spec),
             gain=config.collision_gain,
             minimum_distance=config.min_distance + config.collision_margin,
             detection_distance=config.detection_distance,
@@ -493,19 +507,15 @@ class ChunkIK:
         return self._check_seed(seed)[0]
 
     def _check_seed(self, seed: np.ndarray) -> tuple[np.ndarray, float]:
-        seed = np.asarray(seed, dtype=np.float64)
+        seed = _as_float64(seed, "seed", InvalidSeedError)
         spec = self.spec
         if seed.shape != (spec.n,):
             raise InvalidSeedError(f"seed has shape {seed.shape}, expected ({spec.n},) for {spec.name}")
         if not np.isfinite(seed).all():
             raise InvalidSeedError(f"seed is non-finite at channels {self._names(~np.isfinite(seed))}")
-        outside = (seed < spec.position_min - POSITION_SLACK) | (seed > spec.position_max + POSITION_SLACK)
+        outside = spec.outside_limits(seed, POSITION_SLACK)
         if outside.any():
-            detail = "; ".join(
-                f"{spec.channel_names[i]}={seed[i]:.6g} not in [{spec.position_min[i]:.6g}, {spec.position_max[i]:.6g}]"
-                for i in np.flatnonzero(outside)
-            )
-            raise InvalidSeedError(f"seed outside the position limits: {detail}")
+            raise InvalidSeedError(f"seed outside the position limits: {spec.describe_outside(seed, outside)}")
         seed = np.clip(seed, spec.position_min, spec.position_max)
         distance = self.collision_distance(seed)
         if distance < self.config.min_distance:
@@ -525,7 +535,7 @@ class ChunkIK:
         return [self.spec.channel_names[i] for i in np.flatnonzero(mask)]
 
     def _check_chunk(self, chunk: np.ndarray, width: int, what: str) -> np.ndarray:
-        chunk = np.asarray(chunk, dtype=np.float64)
+        chunk = _as_float64(chunk, what, InvalidChunkError)
         if chunk.ndim != 2 or chunk.shape[1] != width or chunk.shape[0] == 0:
             raise InvalidChunkError(
                 f"{what} has shape {chunk.shape}, expected (H, {width}) with H >= 1 for {self.spec.name}"

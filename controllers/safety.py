@@ -8,9 +8,10 @@ input (the tests check them with MuJoCo's own distance computation, not through 
    |q_i - q_{i-1}| <= v_max T per channel;
 3. no checked geom pair closer than the minimum distance (`mujoco.mj_geomDistance`).
 
-This module holds what those checks need: the table the arms work over (`TableSpec`), the IK's
-own MuJoCo model with that table (`collision_model`), the checked geom pairs per robot
-(`COLLISION_GROUPS`), the distance check (`CollisionChecker`), the report (`SafetyReport`, `Clamp`),
+This module holds what those checks need: the IK's own MuJoCo model of the work cell
+(`collision_model`, built by the robot from its spec's table, as the simulated scene is), the
+checked geom pairs the robot's spec declares (`resolve_groups`; table, other arm and self
+collisions), the distance check (`CollisionChecker`), the report (`SafetyReport`, `Clamp`),
 the exceptions, and for the servo's Ruckig trajectories (Ruckig's free edition ignores position
 limits, and its `Trajectory.position_extrema` can miss an overshoot) the exact position range
 `trajectory_position_range` and the guard `check_plan_within_limits`.
@@ -29,7 +30,7 @@ from controllers.errors import ControllerError, TrajectoryError
 from controllers.extrema import trajectory_position_range
 from controllers.timing import POSITION_SLACK, CyclePlan
 from robots.model import Robot
-from robots.spec import RobotSpec
+from robots.spec import RobotSpec, TableSpec
 
 # ---------------------------------------------------------------------------------- exceptions
 
@@ -48,137 +49,30 @@ class InvalidSeedError(ControllerError, ValueError):
 
 
 class IKConfigError(ControllerError, ValueError):
-    """An IK or table parameter out of its valid range."""
-
-
-# ---------------------------------------------------------------------------------- the table
-
-
-@dataclass(frozen=True)
-class TableSpec:
-    """The table the arms work over: an axis-aligned box in the world frame.
-
-    Attributes:
-        center: (3,) box center, m.
-        half_sizes: (3,) box half sizes along x, y, z, m (all > 0).
-    """
-
-    center: tuple[float, float, float]
-    half_sizes: tuple[float, float, float]
-
-    def __post_init__(self):
-        center = np.asarray(self.center, dtype=np.float64)
-        half = np.asarray(self.half_sizes, dtype=np.float64)
-        if center.shape != (3,) or half.shape != (3,):
-            raise IKConfigError(f"table center {self.center} and half_sizes {self.half_sizes} must have 3 entries each")
-        if not (np.isfinite(center).all() and np.isfinite(half).all() and (half > 0).all()):
-            raise IKConfigError(
-                f"table needs a finite center and finite half sizes > 0, got {self.center}, {self.half_sizes}"
-            )
-        object.__setattr__(self, "center", tuple(float(x) for x in center))
-        object.__setattr__(self, "half_sizes", tuple(float(x) for x in half))
-
-    @property
-    def top(self) -> float:
-        """Height of the table top, m."""
-        return self.center[2] + self.half_sizes[2]
-
-    @classmethod
-    def default(cls, robot_name: str) -> "TableSpec":
-        """The default table of a shipped robot (see `DEFAULT_TABLES`)."""
-        if robot_name not in DEFAULT_TABLES:
-            raise IKConfigError(
-                f"no default table for robot {robot_name!r}; pass a TableSpec (known: {sorted(DEFAULT_TABLES)})"
-            )
-        return DEFAULT_TABLES[robot_name]
-
-
-#: Default tables. Panda: the base stands on the table top at z = 0, the table 1.2 m x 1.6 m in
-#: front of and around it. ALOHA: the reference scene's table collision box (top at z = -0.0009,
-#: the arm bases stand at z = 0.02).
-DEFAULT_TABLES = {
-    "panda": TableSpec(center=(0.5, 0.0, -0.02), half_sizes=(0.6, 0.8, 0.02)),
-    "aloha": TableSpec(center=(0.0, 0.0, -0.1009), half_sizes=(0.61, 0.37, 0.1)),
-}
-
-#: Name of the table geom in the IK's collision model.
-TABLE_GEOM = "ik/table"
-
-
-def collision_model(robot: Robot, table: TableSpec) -> mujoco.MjModel:
-    """The robot's MuJoCo model with the table added as a world box geom named `TABLE_GEOM`."""
-    spec = robot.mj_spec()
-    spec.worldbody.add_geom(
-        name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(table.center), size=list(table.half_sizes)
-    )
-    return spec.compile()
+    """An IK parameter out of its valid range, or collision groups that do not fit the model."""
 
 
 # ---------------------------------------------------------------------------------- checked pairs
 
 
-def _aloha_arm(side: str) -> tuple[str, ...]:
-    """The collision geoms of one ALOHA arm, base to fingers (names in aloha.xml)."""
-    return (
-        f"{side}/base_collision",
-        f"{side}/shoulder_collision",
-        *_aloha_moving(side),
-    )
+def collision_model(robot: Robot, table: TableSpec | None = None) -> mujoco.MjModel:
+    """The robot's work-cell model (`Robot.workcell_spec`: the robot and its table, by default the
+    spec's own), compiled: the model the IK solves and verifies on."""
+    return robot.workcell_spec(table).compile()
 
 
-def _aloha_moving(side: str) -> tuple[str, ...]:
-    """The ALOHA arm's collision geoms that can reach the table: upper arm to fingers."""
-    return (
-        f"{side}/upper_arm_collision",
-        f"{side}/upper_forearm_collision",
-        f"{side}/lower_forearm_collision",
-        f"{side}/wrist_collision",
-        f"{side}/gripper_prop_collision",
-        f"{side}/gripper_bar_collision",
-        f"{side}_camera",
-        f"{side}_left_finger_coll",
-        f"{side}_right_finger_coll",
-    )
-
-
-_PANDA_BODIES = (
-    "panda_link2", "panda_link3", "panda_link4", "panda_link5", "panda_link6", "panda_link7",
-    "panda_hand", "panda_leftfinger", "panda_rightfinger",
-)  # fmt: skip
-
-#: Checked collision pairs per robot, as pairs of groups. A group entry names a geom, or a body
-#: (then all of its collision geoms, those with contype or conaffinity set). Every geom of the
-#: first group is checked against every geom of the second, except pairs that mink's
-#: CollisionAvoidanceLimit drops: geoms welded together or on parent and child bodies.
-#:
-#: Panda: links 2-7, hand and fingers (the example-robot-data collision meshes, finger boxes)
-#: against the table. link0 stands on the table and link1 is its child; both are left out.
-#: ALOHA: every collision geom of the left arm against every one of the right arm, and each arm
-#: from the upper arm to the fingers against the table (the base is welded to the world, the
-#: shoulder its child). Both bases are welded to the world, so mink drops base against base and
-#: each base against the other arm's shoulder (its "child"): 118 arm-arm pairs remain; the bases
-#: stand 0.94 m apart and the shoulders only turn about their vertical axes. The finger-tip
-#: spheres (0.6 mm radius) lie within 0.8 mm of the finger capsules and are left out.
-COLLISION_GROUPS: dict[str, tuple[tuple[tuple[str, ...], tuple[str, ...]], ...]] = {
-    "panda": ((_PANDA_BODIES, (TABLE_GEOM,)),),
-    "aloha": (
-        (_aloha_arm("left"), _aloha_arm("right")),
-        (_aloha_moving("left"), (TABLE_GEOM,)),
-        (_aloha_moving("right"), (TABLE_GEOM,)),
-    ),
-}
-
-
-def resolve_groups(model: mujoco.MjModel, robot_name: str) -> list[tuple[list[int], list[int]]]:
-    """`COLLISION_GROUPS[robot_name]` as geom ids of `model` (mink's collision-pair format).
+def resolve_groups(model: mujoco.MjModel, spec: RobotSpec) -> list[tuple[list[int], list[int]]]:
+    """The spec's collision groups (`RobotSpec.collision_groups`, from its robot.toml) as geom ids
+    of `model` (mink's collision-pair format).
 
     Raises:
-        IKConfigError: the robot has no entry, or an entry names no geom or body of the model.
+        IKConfigError: the spec declares no collision groups, or an entry names no geom or body
+            of the model.
     """
-    if robot_name not in COLLISION_GROUPS:
-        raise IKConfigError(f"no collision pairs defined for robot {robot_name!r} (known: {sorted(COLLISION_GROUPS)})")
+    if not spec.collision_groups:
+        raise IKConfigError(f"{spec.source}: no [[collision]] groups declared for robot {spec.name!r}")
 
-    def geoms(names: Sequence[str]) -> list[int]:
+    def geoms(group: str, names: Sequence[str]) -> list[int]:
         ids: list[int] = []
         for name in names:
             gid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
@@ -187,18 +81,18 @@ def resolve_groups(model: mujoco.MjModel, robot_name: str) -> list[tuple[list[in
                 continue
             bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
             if bid < 0:
-                raise IKConfigError(f"collision group entry {name!r} is neither a geom nor a body of the model")
+                raise IKConfigError(f"collision group {group!r}: {name!r} is neither a geom nor a body of the model")
             body = [
                 g
                 for g in range(model.ngeom)
                 if model.geom_bodyid[g] == bid and (model.geom_contype[g] or model.geom_conaffinity[g])
             ]
             if not body:
-                raise IKConfigError(f"body {name!r} has no collision geom")
+                raise IKConfigError(f"collision group {group!r}: body {name!r} has no collision geom")
             ids.extend(body)
         return ids
 
-    return [(geoms(a), geoms(b)) for a, b in COLLISION_GROUPS[robot_name]]
+    return [(geoms(g.name, g.first), geoms(g.name, g.second)) for g in spec.collision_groups]
 
 
 class CollisionChecker:

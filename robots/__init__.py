@@ -10,7 +10,7 @@ from pathlib import Path
 
 from robots.errors import ConfigurationError, RobotError, RobotSpecError, UnknownRobotError
 from robots.model import JointIndices, Robot, mujoco_frame_pose
-from robots.spec import Channel, EndEffector, RobotSpec
+from robots.spec import TABLE_GEOM, Channel, CollisionGroup, EndEffector, RobotSpec, TableSpec
 
 _ROBOTS_DIR = Path(__file__).parent
 
@@ -34,6 +34,7 @@ def load_robot(name: str) -> Robot:
 
 __all__ = [
     "Channel",
+    "CollisionGroup",
     "ConfigurationError",
     "EndEffector",
     "JointIndices",
@@ -41,6 +42,8 @@ __all__ = [
     "RobotError",
     "RobotSpec",
     "RobotSpecError",
+    "TABLE_GEOM",
+    "TableSpec",
     "UnknownRobotError",
     "available_robots",
     "load_robot",

@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from robots.errors import ConfigurationError, RobotSpecError
-from robots.spec import POSITION_SLACK, RobotSpec
+from robots.spec import POSITION_SLACK, TABLE_GEOM, RobotSpec, TableSpec
 
 
 def example_robot_data_dir() -> Path:
@@ -148,6 +148,23 @@ class Robot:
         spec.option.impratio = 10.0
         return spec
 
+    def workcell_spec(self, table: TableSpec | None = None) -> mujoco.MjSpec:
+        """`mj_spec` with the work cell added: the table (default the spec's own `[table]`) as a
+        world box geom named `TABLE_GEOM`. The simulated scene and the IK's collision model are
+        both built from this, so they agree on every geom the IK checks.
+
+        Raises:
+            RobotSpecError: no table given and the spec has none.
+        """
+        table = self.spec.table if table is None else table
+        if table is None:
+            raise RobotSpecError(f"{self.spec.source}: no [table] in the robot spec and none given")
+        spec = self.mj_spec()
+        spec.worldbody.add_geom(
+            name=TABLE_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, pos=list(table.center), size=list(table.half_sizes)
+        )
+        return spec
+
     #: solref and solimp of the mirrored-finger equality: stiff, so that the passive finger is
     #: not pushed back under the grip (MuJoCo's default 0.02 s let a 15 g finger yield 2 cm).
     MIRROR_SOLREF = (0.004, 1.0)
@@ -220,11 +237,9 @@ class Robot:
             raise ConfigurationError(f"{name} has shape {q.shape}, expected ({self.spec.n},) for {self.spec.name}")
         if not np.all(np.isfinite(q)):
             raise ConfigurationError(f"{name} has non-finite entries at channels {np.flatnonzero(~np.isfinite(q)).tolist()}")
-        outside = (q < self.spec.position_min - tolerance) | (q > self.spec.position_max + tolerance)
+        outside = self.spec.outside_limits(q, tolerance)
         if outside.any():
-            bad = [f"{self.spec.channel_names[i]}={q[i]:.6g} not in [{self.spec.position_min[i]:.6g}, "
-                   f"{self.spec.position_max[i]:.6g}]" for i in np.flatnonzero(outside)]
-            raise ConfigurationError(f"{name} outside the position limits: {'; '.join(bad)}")
+            raise ConfigurationError(f"{name} outside the position limits: {self.spec.describe_outside(q, outside)}")
         return q
 
     def to_model_configuration(self, q: np.ndarray) -> np.ndarray:

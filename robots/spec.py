@@ -3,6 +3,11 @@
 A robot is driven through *command channels*: one position per channel per control cycle. A
 channel drives one model joint, or several joints that move together (a gripper whose second
 finger mirrors the first). Limits, channel scales and the home configuration are per channel.
+
+The same file describes the robot's work cell and what must never touch: the table it works at
+(`[table]`, a box; the simulated scene and the IK's collision model are both built from it) and
+the checked collision pairs (`[[collision]]`, groups of geoms or bodies, the table named by
+`TABLE_GEOM`), so adding a robot edits no controller code.
 """
 
 from __future__ import annotations
@@ -20,6 +25,9 @@ from robots.errors import RobotSpecError
 #: limit overshoot it by round-off of about 1e-9 (measured 1.03e-9 m at the Panda gripper's open
 #: limit), so the slack sits two orders above that and still far below any encoder's resolution.
 POSITION_SLACK = 1e-7
+
+#: Name of the table geom in every model built from a spec with a table (scene and IK alike).
+TABLE_GEOM = "table"
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -59,6 +67,54 @@ class EndEffector:
 
 
 @dataclass(frozen=True)
+class TableSpec:
+    """The table the arms work at: an axis-aligned box in the world frame.
+
+    Attributes:
+        center: (3,) box center, m.
+        half_sizes: (3,) box half sizes along x, y, z, m (all > 0).
+    """
+
+    center: tuple[float, float, float]
+    half_sizes: tuple[float, float, float]
+
+    def __post_init__(self):
+        center = np.asarray(self.center, dtype=np.float64)
+        half = np.asarray(self.half_sizes, dtype=np.float64)
+        if center.shape != (3,) or half.shape != (3,):
+            raise RobotSpecError(f"table center {self.center} and half_sizes {self.half_sizes} must have 3 entries each")
+        if not (np.isfinite(center).all() and np.isfinite(half).all() and (half > 0).all()):
+            raise RobotSpecError(
+                f"table needs a finite center and finite half sizes > 0, got {self.center}, {self.half_sizes}"
+            )
+        object.__setattr__(self, "center", tuple(float(x) for x in center))
+        object.__setattr__(self, "half_sizes", tuple(float(x) for x in half))
+
+    @property
+    def top(self) -> float:
+        """Height of the table top, m."""
+        return self.center[2] + self.half_sizes[2]
+
+
+@dataclass(frozen=True)
+class CollisionGroup:
+    """Checked collision pairs: every geom of `first` against every geom of `second`.
+
+    An entry names a geom, or a body (then all of its collision geoms, those with contype or
+    conaffinity set); `TABLE_GEOM` names the table. Pairs that cannot collide by construction
+    (geoms welded together, on parent and child bodies) are dropped where the pairs are built.
+
+    Attributes:
+        name: what the group checks, e.g. "arm-table" or "self".
+        first, second: geom or body names.
+    """
+
+    name: str
+    first: tuple[str, ...]
+    second: tuple[str, ...]
+
+
+@dataclass(frozen=True)
 class RobotSpec:
     """Everything the controller needs to know about a robot, in command order.
 
@@ -72,6 +128,8 @@ class RobotSpec:
     end_effectors: tuple[EndEffector, ...]
     channels: tuple[Channel, ...]
     source: Path
+    table: TableSpec | None = None
+    collision_groups: tuple[CollisionGroup, ...] = ()
 
     @property
     def n(self) -> int:
@@ -116,6 +174,21 @@ class RobotSpec:
         """Servo ticks in one control period."""
         return int(round(self.control_period / self.servo_period))
 
+    def outside_limits(self, q: np.ndarray, slack: float = 0.0) -> np.ndarray:
+        """Mask (n,) of the channels of q (n,) beyond their position limits by more than `slack`."""
+        return (q < self.position_min - slack) | (q > self.position_max + slack)
+
+    def describe_outside(self, q: np.ndarray, mask: np.ndarray) -> str:
+        """The masked channels of q (n,) and their limits, with every digit of the value (the
+        shortest repr that reads back the same float) and the excess beyond the nearer limit,
+        e.g. "joint1=2.8973001 not in [-2.8973, 2.8973] (1.0e-07 above)"."""
+        parts = []
+        for i in np.flatnonzero(mask):
+            low, high, value = float(self.position_min[i]), float(self.position_max[i]), float(q[i])
+            excess = f"{value - high:.1e} above" if value > high else f"{low - value:.1e} below"
+            parts.append(f"{self.channel_names[i]}={value!r} not in [{low!r}, {high!r}] ({excess})")
+        return "; ".join(parts)
+
     @classmethod
     def from_toml(cls, path: str | Path) -> "RobotSpec":
         """Read and validate a robot spec file.
@@ -148,6 +221,15 @@ class RobotSpec:
             end_effectors = tuple(
                 EndEffector(name=str(e["name"]), frame=str(e["frame"])) for e in raw["end_effector"]
             )
+            table = raw.get("table")
+            if table is not None:
+                table = TableSpec(center=tuple(table["center"]), half_sizes=tuple(table["half_sizes"]))
+            collision_groups = tuple(
+                CollisionGroup(
+                    name=str(g["name"]), first=tuple(str(x) for x in g["first"]), second=tuple(str(x) for x in g["second"])
+                )
+                for g in raw.get("collision", ())
+            )
             spec = cls(
                 name=str(raw["name"]),
                 control_period=float(raw["control_period"]),
@@ -156,7 +238,11 @@ class RobotSpec:
                 end_effectors=end_effectors,
                 channels=channels,
                 source=path,
+                table=table,
+                collision_groups=collision_groups,
             )
+        except RobotSpecError as exc:
+            raise RobotSpecError(f"{path}: {exc}") from exc
         except (KeyError, IndexError, TypeError, ValueError) as exc:
             raise RobotSpecError(f"{path}: missing or malformed field ({exc!r})") from exc
         spec._validate()
@@ -193,5 +279,10 @@ class RobotSpec:
                 f"{where}: control_period {self.control_period} s is not a whole number of servo periods "
                 f"({self.servo_period} s)"
             )
+        for group in self.collision_groups:
+            if not group.first or not group.second:
+                raise RobotSpecError(f"{where}: collision group {group.name!r} has an empty side")
+            if TABLE_GEOM in group.first + group.second and self.table is None:
+                raise RobotSpecError(f"{where}: collision group {group.name!r} names the table, but there is no [table]")
         if self.model.get("format") not in ("urdf", "mjcf"):
             raise RobotSpecError(f"{where}: [model] format must be 'urdf' or 'mjcf', got {self.model.get('format')!r}")

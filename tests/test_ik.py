@@ -17,6 +17,7 @@ from controllers.ik import (
     task_space_layout,
 )
 from controllers.safety import Clamp, IKConfigError, InvalidChunkError, InvalidSeedError, NonFiniteInputError
+from robots.spec import TABLE_GEOM
 
 #: Tracking tolerances on reachable chunks (the IK's own feasibility tolerances are 2 mm and
 #: 10 mrad per waypoint): median and 95th percentile over all waypoints.
@@ -31,11 +32,11 @@ def iks(panda, aloha):
 
 def reachable_chunks(ik, rng, count, horizon=16, speed=0.25):
     """Task-space chunks from FK of random walks (joint steps up to `speed` v_max T) that keep
-    every checked pair 1 cm beyond what the QP keeps; returns [(chunk, seed, walk), ...]."""
+    every checked pair 5 mm beyond what the QP keeps; returns [(chunk, seed, walk), ...]."""
     spec = ik.spec
     step = spec.velocity_max * spec.control_period
     width = spec.position_max - spec.position_min
-    clearance = ik.config.min_distance + ik.config.collision_margin + 0.01
+    clearance = ik.config.min_distance + ik.config.collision_margin + 0.005
     out = []
     while len(out) < count:
         seed = np.clip(spec.home + rng.uniform(-0.15, 0.15, spec.n) * width, spec.position_min, spec.position_max)
@@ -283,7 +284,7 @@ def test_solver_failure_and_wild_solutions_are_contained(panda):
 
 def test_the_ik_model_has_the_table(iks):
     ik = iks["aloha"]
-    table = ik.model.geom("ik/table")
+    table = ik.model.geom(TABLE_GEOM)
     np.testing.assert_allclose(table.size, (0.61, 0.37, 0.1))
     np.testing.assert_allclose(ik.model.geom_pos[table.id], (0.0, 0.0, -0.1009))
     assert ik.table.top == pytest.approx(-0.0009)

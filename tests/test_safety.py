@@ -17,15 +17,16 @@ from ruckig import InputParameter, Ruckig, Trajectory
 from controllers.errors import TrajectoryError
 from controllers.ik import ChunkIK, task_space_chunk
 from controllers.safety import (
-    TABLE_GEOM,
     CollisionChecker,
     InvalidChunkError,
+    InvalidSeedError,
     NonFiniteInputError,
-    TableSpec,
     check_plan_within_limits,
     trajectory_position_range,
 )
 from controllers.timing import CyclePlan, JointTiming, ServoState
+from robots.errors import RobotSpecError
+from robots.spec import TABLE_GEOM, TableSpec
 
 HORIZON = 8
 KINDS = ("noise", "far", "huge", "table", "cross", "collide")
@@ -157,6 +158,28 @@ def test_non_finite_input_raises(iks, name, mode, row, column, value):
         (ik.solve if mode == "task" else ik.project)(chunk, seed)
 
 
+@pytest.mark.parametrize("mode", ["task", "joint"])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        lambda chunk: chunk.astype(str),  # numbers as text
+        lambda chunk: [list(row) for row in chunk[:-1]] + [list(chunk[-1][:-1])],  # ragged
+        lambda chunk: np.full(chunk.shape, None),  # None entries
+        lambda chunk: chunk.astype(complex),  # complex numbers
+        lambda chunk: chunk > 0,  # booleans
+    ],
+)
+def test_non_numeric_input_raises_the_packages_error(iks, mode, bad):
+    ik = iks["panda"]
+    seed = ik.spec.home
+    chunk = task_space_chunk(ik.robot, np.tile(seed, (HORIZON, 1))) if mode == "task" else np.tile(seed, (HORIZON, 1))
+    method = ik.solve if mode == "task" else ik.project
+    with pytest.raises(InvalidChunkError, match="not an array of real numbers"):
+        method(bad(chunk), seed)
+    with pytest.raises(InvalidSeedError, match="seed is not an array of real numbers"):
+        method(chunk, seed.astype(str))
+
+
 # ---------------------------------------------------------------------------------- targeted
 
 
@@ -217,11 +240,27 @@ def _collision_geoms(model, body):
 
 
 def test_checked_pairs_are_the_documented_ones(iks):
+    """Panda: links 2-7, hand and fingers against the table (15 pairs), and each link against every
+    link two or more joints down the chain, the hand and the fingers (link7, link8 and the hand
+    are one rigid body; the fingers are not checked against each other)."""
     model = iks["panda"].model
     table = model.geom(TABLE_GEOM).id
     bodies = [f"panda_link{i}" for i in range(2, 8)] + ["panda_hand", "panda_leftfinger", "panda_rightfinger"]
-    expected = {tuple(sorted((g, table))) for b in bodies for g in _collision_geoms(model, b)}
-    assert set(iks["panda"].checker.pairs) == expected and len(expected) == 15
+    on_table = {tuple(sorted((g, table))) for b in bodies for g in _collision_geoms(model, b)}
+    chain = [f"panda_link{i}" for i in range(8)] + ["panda_hand"]  # the hand rides on link7
+    fingers = ["panda_leftfinger", "panda_rightfinger"]
+    # position along the chain: link i at i, the hand at 7 (welded to link7), the fingers at 8
+    place = {name: min(i, 7) for i, name in enumerate(chain)} | {f: 8 for f in fingers}
+    self_pairs = {
+        tuple(sorted((g1, g2)))
+        for b1 in place
+        for b2 in place
+        if place[b2] >= place[b1] + 2 and b1 not in fingers
+        for g1 in _collision_geoms(model, b1)
+        for g2 in _collision_geoms(model, b2)
+    }
+    assert set(iks["panda"].checker.pairs) == on_table | self_pairs
+    assert len(on_table) == 15 and len(self_pairs) == 83
 
     model = iks["aloha"].model
     table = model.geom(TABLE_GEOM).id
@@ -237,8 +276,16 @@ def test_checked_pairs_are_the_documented_ones(iks):
     for a, b in (("left/base", "right/base"), ("left/base", "right/shoulder"), ("left/shoulder", "right/base")):
         cross.remove(tuple(sorted((model.geom(f"{a}_collision").id, model.geom(f"{b}_collision").id))))
     on_table = {tuple(sorted((g, table))) for side in ("left", "right") for g in arm(side, False)}
-    assert set(iks["aloha"].checker.pairs) == cross | on_table
-    assert len(cross) == 118 and len(on_table) == 18
+    # within an arm: chain positions base 0 ... wrist 5, the gripper's geoms 6, the fingers 7
+    position = dict(zip(["base", "shoulder", *links[:4]], range(6))) | {"gripper_prop": 6, "gripper_bar": 6}
+    within = set()
+    for side in ("left", "right"):
+        place = {model.geom(f"{side}/{k}_collision").id: v for k, v in position.items()}
+        place |= {model.geom(f"{side}_camera").id: 6}
+        place |= {model.geom(f"{side}_{f}_finger_coll").id: 7 for f in ("left", "right")}
+        within |= {tuple(sorted((a, b))) for a in place for b in place if place[b] >= place[a] + 2}
+    assert set(iks["aloha"].checker.pairs) == cross | on_table | within
+    assert len(cross) == 118 and len(on_table) == 18 and len(within) == 2 * 37
 
 
 def test_checker_lower_bounds_never_exceed_distances(iks, robot):
@@ -260,12 +307,12 @@ def test_checker_lower_bounds_never_exceed_distances(iks, robot):
         np.testing.assert_allclose(checker.pair_distances(data), np.minimum(exact, 10.0))
 
 
-def test_table_spec_is_validated():
-    with pytest.raises(ValueError, match="half sizes"):
+def test_table_spec_is_validated(panda):
+    with pytest.raises(RobotSpecError, match="half sizes"):
         TableSpec(center=(0, 0, 0), half_sizes=(0.5, -0.1, 0.1))
-    with pytest.raises(ValueError, match="3 entries"):
+    with pytest.raises(RobotSpecError, match="3 entries"):
         TableSpec(center=(0, 0), half_sizes=(0.5, 0.5, 0.1))
-    assert TableSpec.default("panda").top == 0.0
+    assert panda.spec.table.top == 0.0
 
 
 # ---------------------------------------------------------------------------------- the servo

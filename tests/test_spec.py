@@ -90,3 +90,47 @@ def test_missing_and_malformed_files_name_the_file(tmp_path):
         RobotSpec.from_toml(tmp_path / "absent.toml")
     with pytest.raises(RobotSpecError, match="not valid TOML"):
         RobotSpec.from_toml(_write(tmp_path, "name = "))
+
+
+_WORK_CELL = """
+[table]
+center = [0.5, 0.0, -0.02]
+half_sizes = [0.6, 0.8, 0.02]
+[[collision]]
+name = "arm-table"
+first = ["link2", "hand"]
+second = ["table"]
+"""
+
+
+def test_the_work_cell_and_collision_groups_parse(tmp_path):
+    spec = RobotSpec.from_toml(_write(tmp_path, _GOOD + _WORK_CELL))
+    assert spec.table.center == (0.5, 0.0, -0.02) and spec.table.top == pytest.approx(0.0)
+    (group,) = spec.collision_groups
+    assert (group.name, group.first, group.second) == ("arm-table", ("link2", "hand"), ("table",))
+    assert RobotSpec.from_toml(_write(tmp_path, _GOOD)).table is None
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("half_sizes = [0.6, 0.8, 0.02]", "half_sizes = [0.6, 0.0, 0.02]", "half sizes > 0"),
+        ("center = [0.5, 0.0, -0.02]", "center = [0.5, 0.0]", "3 entries"),
+        ('second = ["table"]', "second = []", "empty side"),
+        ("[table]\ncenter = [0.5, 0.0, -0.02]\nhalf_sizes = [0.6, 0.8, 0.02]\n", "", "there is no \\[table\\]"),
+        ('first = ["link2", "hand"]\n', "", "missing or malformed"),
+    ],
+)
+def test_a_bad_work_cell_names_the_problem(tmp_path, old, new, message):
+    text = _GOOD + _WORK_CELL.replace(old, new)
+    with pytest.raises(RobotSpecError, match=message):
+        RobotSpec.from_toml(_write(tmp_path, text))
+
+
+def test_shipped_robots_declare_their_table_and_self_collision_groups():
+    for name in robots.available_robots():
+        spec = robots.robot_spec(name)
+        assert spec.table is not None
+        names = [g.name for g in spec.collision_groups]
+        assert any("table" in g.second for g in spec.collision_groups)
+        assert any("self" in n for n in names), names

@@ -34,6 +34,7 @@ from bicpo_wbc.sim.errors import SceneError
 from bicpo_wbc.sim.objects import ObjectSpec, add_object
 from controllers.servo import MujocoServo
 from robots.model import Robot
+from robots.spec import TABLE_GEOM, TableSpec
 
 @dataclass(frozen=True)
 class GripperSpec:
@@ -86,6 +87,8 @@ class PandaTabletopConfig:
         pad_thickness: m (the pad is visual only; blocks rest on the table).
         friction: sliding friction of the objects.
         table_friction: sliding friction of every contact with the table.
+        table: the table box; None takes the robot spec's own `[table]`, which the IK checks by
+            default (a scene with another table hands it to its IK as `Scene.table`).
         layout: the random layout of blocks and pads.
         workspace: (x_min, x_max, y_min, y_max) where instructions may take objects, m.
     """
@@ -97,6 +100,7 @@ class PandaTabletopConfig:
     pad_thickness: float = 0.002
     friction: float = 1.5
     table_friction: float = 0.5
+    table: TableSpec | None = None
     layout: Layout = field(default_factory=lambda: Layout(x=(0.35, 0.65), y=(-0.25, 0.25), gap=0.03))
     workspace: tuple[float, float, float, float] = (0.3, 0.75, -0.35, 0.35)
 
@@ -117,6 +121,7 @@ class AlohaTabletopConfig:
         distractors: further objects, not named by any instruction.
         friction: sliding friction of the objects.
         table_friction: sliding friction of every contact with the table.
+        table: the table box; None takes the robot spec's own `[table]` (see PandaTabletopConfig).
         layout: the random layout of all objects.
         workspace: (x_min, x_max, y_min, y_max) where instructions may take objects, m.
     """
@@ -135,6 +140,7 @@ class AlohaTabletopConfig:
     )
     friction: float = 1.5
     table_friction: float = 0.5
+    table: TableSpec | None = None
     layout: Layout = field(default_factory=lambda: Layout(x=(-0.2, 0.2), y=(-0.1, 0.15), gap=0.02))
     workspace: tuple[float, float, float, float] = (-0.3, 0.3, -0.2, 0.25)
 
@@ -228,6 +234,8 @@ class Scene:
         servo: the robot's servo in this model.
         objects: the objects, in token order.
         grippers: the robot's grippers.
+        table: the table box (the geom `TABLE_GEOM`); pass it to `ChunkIK` so that the IK checks
+            this table.
         table_height: z of the table top, m.
         layout: how `reset` lays the objects out.
         workspace: (x_min, x_max, y_min, y_max) where instructions may take objects, m.
@@ -241,7 +249,7 @@ class Scene:
         spec: mujoco.MjSpec,
         objects: tuple[ObjectSpec, ...],
         grippers: tuple[GripperSpec, ...],
-        table_height: float,
+        table: TableSpec,
         layout: Layout,
         workspace: tuple[float, float, float, float],
     ):
@@ -253,7 +261,8 @@ class Scene:
             raise SceneError(f"the {suite} scene does not compile: {exc}") from exc
         self.data = mujoco.MjData(self.model)
         self.servo = MujocoServo(robot, self.model, self.data)
-        self.table_height = float(table_height)
+        self.table = table
+        self.table_height = table.top
         self.layout = layout
         self.workspace = tuple(float(w) for w in workspace)
         self.objects = tuple(self._compile_object(o) for o in objects)
@@ -262,6 +271,7 @@ class Scene:
         robot_bodies = [robot.mj_model.body(i).name for i in range(1, robot.mj_model.nbody)]
         self._robot_bodies = np.array([self._body_id(name) for name in robot_bodies], dtype=np.intp)
         self._object_bodies = np.array([o.body for o in self.objects], dtype=np.intp)
+        self._table_geom = self.model.geom(TABLE_GEOM).id
         self.cameras = tuple(self.model.camera(i).name for i in range(self.model.ncam))
         mujoco.mj_forward(self.model, self.data)
 
@@ -399,6 +409,29 @@ class Scene:
         depths = -self.data.contact.dist[:n][involved]
         return float(max(depths.max(initial=0.0), 0.0))
 
+    def robot_penetration(self) -> tuple[float, tuple[str, str] | None]:
+        """The deepest penetration, m (>= 0), of the current contacts between the robot and itself
+        or the robot and the table (MuJoCo's own collision detection, as last run by mj_forward or
+        mj_collision), and the names of that contact's two geoms (body names for unnamed geoms),
+        or None when there is no such contact."""
+        n = self.data.ncon
+        if n == 0:
+            return 0.0, None
+        geoms = self.data.contact.geom[:n]
+        robot = np.isin(self.model.geom_bodyid[geoms], self._robot_bodies)
+        table = geoms == self._table_geom
+        involved = (robot[:, 0] & (robot[:, 1] | table[:, 1])) | (robot[:, 1] & table[:, 0])
+        if not involved.any():
+            return 0.0, None
+        depths = np.where(involved, -self.data.contact.dist[:n], -np.inf)
+        deepest = int(np.argmax(depths))
+        if depths[deepest] <= 0:
+            return 0.0, None
+        names = tuple(
+            self.model.geom(g).name or self.model.body(self.model.geom_bodyid[g]).name for g in geoms[deepest]
+        )
+        return float(depths[deepest]), names
+
     # ------------------------------------------------------------------------------ reset
 
     def reset(self, rng: np.random.Generator) -> None:
@@ -462,22 +495,22 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     return quaternion
 
 
-def _add_table(spec: mujoco.MjSpec, pos, half_size, friction: float) -> None:
-    """The table box (a world geom whose contact parameters win: priority 1) and a floor plane."""
-    spec.worldbody.add_geom(
-        name="table",
-        type=mujoco.mjtGeom.mjGEOM_BOX,
-        pos=pos,
-        size=half_size,
-        rgba=(0.62, 0.52, 0.42, 1.0),
-        friction=(friction, 0.005, 0.0001),
-        priority=1,
-    )
-    top = pos[2] + half_size[2]
+def _work_cell(robot: Robot, table: TableSpec | None, friction: float) -> tuple[mujoco.MjSpec, TableSpec]:
+    """The robot's work-cell spec (`Robot.workcell_spec`: the robot and the table geom the IK
+    checks too), the table's look and contact parameters (they win: priority 1), and a floor
+    plane below. Returns the spec and the table."""
+    table = robot.spec.table if table is None else table
+    spec = robot.workcell_spec(table)
+    geom = spec.geom(TABLE_GEOM)
+    geom.rgba = (0.62, 0.52, 0.42, 1.0)
+    geom.friction = (friction, 0.005, 0.0001)
+    geom.priority = 1
+    top = table.top
     spec.worldbody.add_geom(
         name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=(0.0, 0.0, top - _FLOOR_DEPTH), size=(3.0, 3.0, 0.1),
         rgba=(0.3, 0.32, 0.35, 1.0),
     )
+    return spec, table
 
 
 def _without_shadows(spec: mujoco.MjSpec) -> None:
@@ -494,14 +527,13 @@ def _add_camera(parent: mujoco.MjsBody, name: str, eye, target, up=(0.0, 0.0, 1.
 def panda_tabletop(config: PandaTabletopConfig = PandaTabletopConfig(), robot: Robot | None = None) -> Scene:
     """The Panda tabletop scene.
 
-    The robot's base stands at the origin on the table (top z = 0, box center (0.45, 0, -0.02),
-    half-sizes (0.6, 0.8, 0.02)). Objects: one block `<color>_block` and one pad `<color>_pad` per
+    The robot's base stands at the origin on the table (by default the robot's own: top z = 0,
+    box center (0.45, 0, -0.02), half-sizes (0.6, 0.8, 0.02)). Objects: one block `<color>_block` and one pad `<color>_pad` per
     color. Cameras: "front" (across the table, looking at the robot and the workspace) and
     "wrist" (on the hand, looking along the fingers).
     """
     robot = robots.load_robot("panda") if robot is None else robot
-    spec = robot.mj_spec()
-    _add_table(spec, pos=(0.45, 0.0, -0.02), half_size=(0.6, 0.8, 0.02), friction=config.table_friction)
+    spec, table = _work_cell(robot, config.table, config.table_friction)
     spec.worldbody.add_light(
         name="sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, pos=(0.0, 0.0, 2.0), dir=(0.2, 0.1, -1.0),
         diffuse=(0.7, 0.7, 0.7),
@@ -523,25 +555,24 @@ def panda_tabletop(config: PandaTabletopConfig = PandaTabletopConfig(), robot: R
     hand = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
     grippers = (GripperSpec("gripper", "gripper", "tcp", ("panda_leftfinger", "panda_rightfinger"), hand),)
     return Scene(
-        "panda", robot, spec, objects, grippers, table_height=0.0, layout=config.layout, workspace=config.workspace
+        "panda", robot, spec, objects, grippers, table=table, layout=config.layout, workspace=config.workspace
     )
 
 
 def aloha_tabletop(config: AlohaTabletopConfig = AlohaTabletopConfig(), robot: Robot | None = None) -> Scene:
     """The ALOHA tabletop scene.
 
-    The table is the reference scene's box (center (0, 0, -0.1009), half-sizes (0.61, 0.37, 0.1);
-    top at z = -0.0009). Objects: cubes `<color>_cube`, a box peg "peg" (long axis = its x axis),
+    The table is by default the robot's own, the reference scene's box (center (0, 0, -0.1009),
+    half-sizes (0.61, 0.37, 0.1); top at z = -0.0009). Objects: cubes `<color>_cube`, a box peg "peg" (long axis = its x axis),
     a socket "socket" (four walls around a square hole, open at the bottom: the table closes it),
     and the distractors. Cameras: the robot's own (teleoperator_pov, collaborator_pov,
     wrist_cam_left, wrist_cam_right) and "top", looking down on the table.
     """
     robot = robots.load_robot("aloha") if robot is None else robot
-    spec = robot.mj_spec()
+    spec, table = _work_cell(robot, config.table, config.table_friction)
     # The robot's file gives every body's inertia (inertiafromgeom="false"); the objects take
     # theirs from their geoms.
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_AUTO
-    _add_table(spec, pos=(0.0, 0.0, -0.1009), half_size=(0.61, 0.37, 0.1), friction=config.table_friction)
     _without_shadows(spec)  # the robot's file brings two spot lights
     s = config.cube_size
     objects = tuple(ObjectSpec(cube_name(c), "block", c, (s, s, s), mass=config.cube_mass) for c in config.colors)
@@ -564,7 +595,7 @@ def aloha_tabletop(config: AlohaTabletopConfig = AlohaTabletopConfig(), robot: R
         for arm in ("left", "right")
     )
     return Scene(
-        "aloha", robot, spec, objects, grippers, table_height=-0.0009, layout=config.layout, workspace=config.workspace
+        "aloha", robot, spec, objects, grippers, table=table, layout=config.layout, workspace=config.workspace
     )
 
 

@@ -228,7 +228,7 @@ def record_requests(
     if episodes < 1 or cycles < 1 or not delays or min(delays) < 2:
         raise CandidateError(f"episodes {episodes}, cycles {cycles}, delays {delays}: need >= 1, >= 1, all k >= 2")
     scene = make_scene(bundle.robot)
-    mapper = ChunkIK(scene.robot, policy_ik_config(bundle.robot)).mapper(
+    mapper = ChunkIK(scene.robot, policy_ik_config(bundle.robot), table=scene.table).mapper(
         bundle.layout.action_space, accept_infeasible=True
     )
     rng = np.random.default_rng(seed)
