@@ -29,9 +29,13 @@ def haar_matrix(horizon: int) -> torch.Tensor:
 class ChunkTransform(nn.Module):
     """An orthogonal change of time coordinates for chunks (B, H, d).
 
+    Chunks of any floating dtype are transformed with the matrix in that dtype, so a float64 round
+    trip is exact to float64 rounding (about 1e-16) and a float32 one to float32 rounding.
+
     Args:
-        matrix: (H, H) orthogonal, H even; kept as a fixed, non-persistent buffer (never trained,
-            never stored in checkpoints).
+        matrix: (H, H) orthogonal, H even; kept in float64 as a fixed, non-persistent buffer (never
+            trained, never stored in checkpoints, not cast by `Module.float()` or `.to(dtype)`),
+            with a float32 copy for the policies' float32 chunks.
     """
 
     def __init__(self, matrix: torch.Tensor):
@@ -39,7 +43,14 @@ class ChunkTransform(nn.Module):
         horizon = matrix.shape[0]
         if matrix.shape != (horizon, horizon) or horizon % 2:
             raise ValueError(f"transform matrix has shape {tuple(matrix.shape)}, expected (H, H) with H even")
+        self._matrix64 = matrix.to(torch.float64)
         self.register_buffer("matrix", matrix.to(torch.float32), persistent=False)
+
+    def _matrix_for(self, chunk: torch.Tensor) -> torch.Tensor:
+        """W in the chunk's dtype and on its device: exact in float64, else the float32 buffer."""
+        if chunk.dtype == torch.float64:
+            return self._matrix64.to(device=chunk.device)
+        return self.matrix.to(dtype=chunk.dtype)
 
     @property
     def horizon(self) -> int:
@@ -49,13 +60,13 @@ class ChunkTransform(nn.Module):
         """(B, H, d) -> (C (B, H/2, d), D (B, H/2, d))."""
         if chunk.shape[-2] != self.horizon:
             raise ValueError(f"chunk has {chunk.shape[-2]} steps, the transform expects H={self.horizon}")
-        coefficients = torch.einsum("ij,...jd->...id", self.matrix, chunk)  # eq:haar_matrix: [C; D] = W_H A
+        coefficients = torch.einsum("ij,...jd->...id", self._matrix_for(chunk), chunk)  # eq:haar_matrix: [C; D] = W_H A
         return coefficients.chunk(2, dim=-2)
 
     def inverse(self, scaffold: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
-        """(C (B, H/2, d), D (B, H/2, d)) -> A (B, H, d), exact up to float rounding."""
+        """(C (B, H/2, d), D (B, H/2, d)) -> A (B, H, d), exact up to rounding in their dtype."""
         coefficients = torch.cat([scaffold, residual], dim=-2)
-        return torch.einsum("ji,...jd->...id", self.matrix, coefficients)  # eq:haar_matrix: A = W_H^T [C; D]
+        return torch.einsum("ji,...jd->...id", self._matrix_for(coefficients), coefficients)  # eq:haar_matrix: A = W_H^T [C; D]
 
 
 class HaarTransform(ChunkTransform):
