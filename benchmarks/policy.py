@@ -8,6 +8,12 @@ networks are timed; without it, freshly initialized ones of the same sizes. Late
 evaluations each; the row "bicpo, 1 step" is the paper's two evaluations), flow matching 10
 Euler steps, RTC 10 steps each with a vector-Jacobian product through the network, Legato 10
 steps. Ratios are to BICPO-VLA. Training: samples per second of one optimizer step, batch 64.
+
+    OMP_NUM_THREADS=1 python benchmarks/policy.py --train-against REV [--train-data DIR] [--train-rounds 5]
+
+adds BICPO-VLA's training throughput on demonstration pairs, this tree against the training code
+of git revision REV, old and new alternating in fresh processes (`benchmarks/training.py
+throughput`; without --train-data, 40 episodes are recorded into a temporary folder first).
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import argparse
 import copy
 import dataclasses
 import platform
+import tempfile
 from pathlib import Path
 
 import torch
@@ -53,6 +60,10 @@ def main() -> None:
     parser.add_argument("--robot", default="panda")
     parser.add_argument("--bundles", type=Path, default=None)
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--train-against", metavar="REV", default=None)
+    parser.add_argument("--train-data", type=Path, default=None)
+    parser.add_argument("--train-steps", type=int, default=30)
+    parser.add_argument("--train-rounds", type=int, default=5)
     args = parser.parse_args()
     robot = robots.load_robot(args.robot)
     tokenizer = suite_tokenizer(args.robot)
@@ -97,6 +108,12 @@ def main() -> None:
 
             train_rate = f"{64 / median_seconds(step, max(3, args.repeats // 5)):.0f}"
         print(f"{kind:14s} {latency * 1e3:7.1f}ms {latency / base:8.2f}x {train_rate:>16s}")
+    if args.train_against is not None:
+        import training
+
+        with tempfile.TemporaryDirectory() as scratch:
+            data = args.train_data or training.record_dataset(Path(scratch) / "demos", 40, 1, 137)
+            training.throughput(data, args.train_against, args.train_steps, args.train_rounds)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,12 @@ float64) and the policy side (torch float32). Both build the same inputs, from t
               request step; a training label, like target
 
 Actions are task-space (controllers.ik layout) or joint-space, by `PairLayout.action_space`.
+
+`build_pairs` normalizes each episode's cycles once (`Frames`) and keeps per pair only its
+(episode, r, k), its rolled handoff features and its referents; `Pairs.batch` gathers a batch's
+history, target and prefix rows from the frames when it is drawn. The full Panda data (about
+530 000 pairs of 2 655 episodes) then holds one copy of its cycles instead of T history steps
+and 2H actions per pair.
 """
 
 from __future__ import annotations

@@ -1,0 +1,277 @@
+"""BICPO-VLA training, this tree against a git revision of its training code: throughput, loss
+curves from one seed, and the peak memory of the imitation entry on a dataset of full size.
+
+    python benchmarks/training.py data --out /tmp/demos --episodes 40 [--copies 1] [--cycles 137]
+    OMP_NUM_THREADS=1 python benchmarks/training.py throughput --data /tmp/demos --against REV
+    OMP_NUM_THREADS=1 python benchmarks/training.py curve --data /tmp/demos --against REV --steps 2000
+    OMP_NUM_THREADS=1 python benchmarks/training.py memory --data /tmp/full [--against REV] --steps 300
+
+`data` records episodes in the Panda scene: the servo executes a smooth joint motion (a random
+phase, amplitude and frequency per episode and joint) under an instruction of the suite, and
+`--copies` repeats the recorded episodes to reach a dataset's size without simulating it all
+(pair building and memory depend on the number of cycles, not on their variety).
+
+"The old code" is this working tree with the training code of revision REV: the files of
+`TRAINING_FILES` as they were at REV, everything else as it is now (so both read the same
+dataset format). Each measurement runs in its own process (`PYTHONPATH` the tree's copy), old
+and new alternating, on the pipeline's BICPO-VLA settings (`ModelSize()`, proprio
+"position_pose", history dropout 0.3, batch 64, lr 1e-3):
+
+- throughput: samples/s of `Trainer.fit` (batch assembly, forward, backward, AdamW) over
+  `--steps` steps after 3 untimed ones, `--rounds` rounds each; the ratio of the medians.
+- curve: the logged training losses (means over 50 steps) of `--steps` steps from one seed, old
+  against new, and new against new from another seed (the size of noise).
+- memory: peak RSS of `bicpo_wbc.train.imitation.train` (load, normalizer, pairs, split,
+  `--steps` imitation steps with validation) in a fresh process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+
+#: The training code an old revision contributes (the rest of the tree is the current one).
+TRAINING_FILES = (
+    "bicpo_wbc/train/batches.py",
+    "bicpo_wbc/train/imitation.py",
+    "policies/trainer.py",
+    "policies/encoders.py",
+    "policies/flow_matching.py",
+    "policies/legato.py",
+    "policies/bicpo_vla",
+)
+_PACKAGES = ("robots", "controllers", "policies", "bicpo_wbc")
+
+
+# ------------------------------------------------------------------------------------ the trees
+
+
+def revision_tree(revision: str, dest: Path) -> Path:
+    """A copy of this tree's packages in `dest` with TRAINING_FILES as of `revision`."""
+    for package in _PACKAGES:
+        shutil.copytree(REPO / package, dest / package, ignore=shutil.ignore_patterns("__pycache__", "checkpoints"))
+    listed = subprocess.run(["git", "ls-tree", "-r", "--name-only", revision, "--", *TRAINING_FILES], cwd=REPO,
+                            check=True, capture_output=True, text=True).stdout.split()  # fmt: skip
+    if not listed:
+        raise SystemExit(f"revision {revision!r} holds none of {TRAINING_FILES}")
+    for path in listed:
+        text = subprocess.run(["git", "show", f"{revision}:{path}"], cwd=REPO, check=True, capture_output=True).stdout
+        (dest / path).parent.mkdir(parents=True, exist_ok=True)
+        (dest / path).write_bytes(text)
+    return dest
+
+
+def run_worker(tree: Path, task: dict, timeout: float | None = None) -> dict:
+    """Run `task` in a fresh process importing the packages of `tree`; its JSON result."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    done = subprocess.run([sys.executable, str(Path(__file__).resolve()), "_worker", json.dumps(task)], env=env,
+                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+    if done.returncode != 0:
+        raise SystemExit(f"worker failed ({tree}):\n{done.stderr[-4000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+# ------------------------------------------------------------------------------------- the data
+
+
+def record_dataset(out: Path, episodes: int, copies: int, cycles: int, seed: int = 0) -> Path:
+    """Record `episodes` smooth-motion episodes of `cycles` cycles in the Panda scene and write
+    each `copies` times (episodes * copies in all) to `out`."""
+    from bicpo_wbc.data import Episode, write_dataset
+    from bicpo_wbc.sim import make_scene, sample_task
+    from bicpo_wbc.sim.observations import observe
+    from controllers.ik import task_space_chunk
+
+    scene = make_scene("panda")
+    spec, recorded = scene.robot.spec, []
+    for e in range(episodes):
+        rng = np.random.default_rng([seed, e])
+        scene.reset(rng)
+        instruction = sample_task(scene, rng).instruction
+        amplitude, frequency = rng.uniform(0.05, 0.2, 7), rng.uniform(0.1, 0.4, 7)
+        phase, gripper = rng.uniform(0, 2 * np.pi, 7), rng.uniform(0.0, 0.04)
+        rows = {k: [] for k in ("state", "objects", "q", "v", "a", "command", "action")}
+        for t in range(cycles):
+            obs, servo = observe(scene), scene.servo
+            rows["state"].append(np.r_[obs.q, obs.v])
+            rows["objects"].append(obs.objects.reshape(-1))
+            for name in ("q", "v", "a", "command"):
+                rows[name].append(getattr(servo.state, name))
+            u = spec.home.copy()
+            u[:7] += amplitude * np.sin(frequency * t + phase)
+            u[7] = gripper
+            servo.execute(u)
+            rows["action"].append(u)
+        action = np.array(rows["action"])
+        recorded.append(Episode(
+            instruction=instruction, state=np.array(rows["state"], dtype=np.float32),
+            objects=np.array(rows["objects"], dtype=np.float32), action=action,
+            task_action=task_space_chunk(scene.robot, action), servo_q=np.array(rows["q"]),
+            servo_v=np.array(rows["v"]), servo_a=np.array(rows["a"]), servo_command=np.array(rows["command"]),
+            success=True, seed=e,
+        ))  # fmt: skip
+    return write_dataset(out, recorded * copies, robot="panda", fps=1.0 / spec.control_period)
+
+
+# ---------------------------------------------------------------------------------- the worker
+
+
+def _setup(task: dict):
+    """Pairs (train, validation), a fresh policy and the pair count, as the pipeline's
+    BICPO-VLA imitation stage builds them."""
+    import torch
+
+    import robots
+    from bicpo_wbc.data import load_dataset
+    from bicpo_wbc.sim.observations import MAX_OBJECTS
+    from bicpo_wbc.train.batches import Normalizer, PairLayout, build_pairs, with_handoff_normalized
+    from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
+
+    torch.set_num_threads(1)
+    dataset = load_dataset(task["data"])
+    robot = robots.load_robot(dataset.robot)
+    layout = PairLayout(alignment="handoff", proprio="position_pose")
+    tokenizer = suite_tokenizer(dataset.robot)
+    normalizer = Normalizer.from_dataset(dataset, layout.action_space, MAX_OBJECTS)
+    raw = build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS)
+    pairs, _ = with_handoff_normalized(raw, normalizer)
+    train, val = pairs.split(0.1, task["seed"])
+    torch.manual_seed(task["seed"])
+    return train, val, make_policy("bicpo", robot, layout, tokenizer, ModelSize()), len(pairs)
+
+
+def _worker(task: dict) -> dict:
+    from policies.trainer import Trainer, TrainerConfig
+
+    def config(steps: int, **kw) -> TrainerConfig:
+        return TrainerConfig(steps=steps, lr=1e-3, seed=task["seed"], progress=False, **kw)
+
+    if task["kind"] == "memory":
+        from bicpo_wbc.train.imitation import train
+
+        start = time.perf_counter()
+        with tempfile.TemporaryDirectory() as out:
+            train("bicpo", "panda", Path(task["data"]), Path(out), steps=task["steps"], warmup_steps=0, lr=1e-3,
+                  proprio="position_pose", history_dropout=0.3, progress=False)  # fmt: skip
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        return {"peak_rss_mb": peak_mb, "seconds": time.perf_counter() - start}
+    train, val, policy, count = _setup(task)
+    sampler = train.sampler(0.3)
+    if task["kind"] == "throughput":
+        import copy
+
+        Trainer(copy.deepcopy(policy), sampler, None, config(3)).fit()
+        start = time.perf_counter()
+        Trainer(policy, sampler, None, config(task["steps"], log_every=task["steps"])).fit()
+        return {"samples_per_s": 64 * task["steps"] / (time.perf_counter() - start), "pairs": count}
+    history = Trainer(policy, sampler, val.batches(64), config(task["steps"], log_every=50,
+                      val_every=task["steps"])).fit()  # fmt: skip
+    return {
+        "loss": [r["loss"] for r in history if "loss" in r],
+        "val_loss": [r["val_loss"] for r in history if "val_loss" in r],
+        "pairs": count,
+    }
+
+
+# ---------------------------------------------------------------------------------- the parent
+
+
+def _trees(against: str, scratch: Path) -> dict[str, Path]:
+    return {"old": revision_tree(against, scratch / "old"), "new": REPO}
+
+
+def throughput(data: Path, against: str, steps: int, rounds: int) -> dict[str, list[float]]:
+    """Samples/s of old and new, alternating, `rounds` each; prints and returns them."""
+    rates: dict[str, list[float]] = {"old": [], "new": []}
+    with tempfile.TemporaryDirectory() as scratch:
+        trees = _trees(against, Path(scratch))
+        for _ in range(rounds):
+            for name, tree in trees.items():
+                result = run_worker(tree, {"kind": "throughput", "data": str(data), "seed": 0, "steps": steps})
+                rates[name].append(result["samples_per_s"])
+    old, new = np.median(rates["old"]), np.median(rates["new"])
+    print(f"training throughput, batch 64, {steps} steps x {rounds} rounds, {result['pairs']} pairs "
+          f"(old = training code of {against}):")  # fmt: skip
+    for name in rates:
+        print(f"  {name}: " + ", ".join(f"{r:.0f}" for r in rates[name]) + f" samples/s (median {np.median(rates[name]):.0f})")
+    print(f"  new / old: {new / old:.2f}x (per round: " +
+          ", ".join(f"{n / o:.2f}x" for o, n in zip(rates["old"], rates["new"])) + ")")  # fmt: skip
+    return rates
+
+
+def curve(data: Path, against: str, steps: int) -> None:
+    runs = {}
+    with tempfile.TemporaryDirectory() as scratch:
+        trees = _trees(against, Path(scratch))
+        for label, tree, seed in (("old, seed 0", trees["old"], 0), ("new, seed 0", trees["new"], 0),
+                                  ("new, seed 1", trees["new"], 1)):  # fmt: skip
+            runs[label] = run_worker(tree, {"kind": "curve", "data": str(data), "seed": seed, "steps": steps})
+    old, new, other = (np.array(runs[k]["loss"]) for k in runs)
+    print(f"loss curves, {steps} steps, logged every 50 ({runs['old, seed 0']['pairs']} pairs, old = {against}):")
+    print(f"{'step':>6s} " + " ".join(f"{k:>12s}" for k in runs))
+    for i in list(range(0, len(old), max(1, len(old) // 10))) + [len(old) - 1]:
+        print(f"{50 * (i + 1):6d} " + " ".join(f"{v[i]:12.4f}" for v in (old, new, other)))
+    tail = slice(len(old) // 2, None)
+    print(f"  mean |new - old| (seed 0): {np.abs(new - old).mean():.4f}, last half {np.abs(new - old)[tail].mean():.4f}")
+    print(f"  mean |seed 1 - seed 0| (new): {np.abs(other - new).mean():.4f}, last half "
+          f"{np.abs(other - new)[tail].mean():.4f}")  # fmt: skip
+    print("  validation loss at the end: " + ", ".join(f"{k} {runs[k]['val_loss'][-1]:.4f}" for k in runs))
+
+
+def memory(data: Path, against: str | None, steps: int) -> None:
+    with tempfile.TemporaryDirectory() as scratch:
+        trees = _trees(against, Path(scratch)) if against else {"new": REPO}
+        for name, tree in trees.items():
+            result = run_worker(tree, {"kind": "memory", "data": str(data), "seed": 0, "steps": steps})
+            print(f"{name}: peak RSS {result['peak_rss_mb']:.0f} MB, {result['seconds']:.0f} s "
+                  f"({data}, {steps} imitation steps)")  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("data")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--copies", type=int, default=1)
+    p.add_argument("--cycles", type=int, default=137)
+    for name in ("throughput", "curve", "memory"):
+        p = sub.add_parser(name)
+        p.add_argument("--data", type=Path, required=True)
+        p.add_argument("--against", required=name != "memory", default=None)
+        p.add_argument("--steps", type=int, default={"throughput": 30, "curve": 2000, "memory": 300}[name])
+        if name == "throughput":
+            p.add_argument("--rounds", type=int, default=3)
+    p = sub.add_parser("_worker")
+    p.add_argument("task")
+    args = parser.parse_args()
+    if args.command == "_worker":
+        print(json.dumps(_worker(json.loads(args.task))))
+        return
+    print(f"machine: {platform.machine()}, python {platform.python_version()}, {os.cpu_count()} cores")
+    if args.command == "data":
+        path = record_dataset(args.out, args.episodes, args.copies, args.cycles)
+        print(f"wrote {args.episodes * args.copies} episodes of {args.cycles} cycles to {path}")
+    elif args.command == "throughput":
+        throughput(args.data, args.against, args.steps, args.rounds)
+    elif args.command == "curve":
+        curve(args.data, args.against, args.steps)
+    else:
+        memory(args.data, args.against, args.steps)
+
+
+if __name__ == "__main__":
+    main()
