@@ -16,12 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.errors import real_array
 from controllers.timing import POSITION_SLACK, JointTiming, ServoState
 from robots.model import Robot
 
 
 class RolloutError(ValueError):
-    """Bad input to the rollout: shapes, non-finite values, k < 1, commands outside limits."""
+    """Bad input to the rollout: shapes, non-numeric or non-finite values, k < 1, commands outside
+    the limits, a request state outside its limits (its last command included)."""
 
 
 @dataclass(frozen=True)
@@ -93,7 +95,7 @@ class HandoffRollout:
         self._q_max = robot.spec.position_max + POSITION_SLACK
 
     def _check_commands(self, commands: np.ndarray) -> np.ndarray:
-        commands = np.asarray(commands, dtype=np.float64)
+        commands = real_array(commands, "outgoing commands", RolloutError)
         if commands.ndim != 2 or commands.shape[1] != self.n:
             raise RolloutError(f"outgoing commands have shape {commands.shape}, expected (k, {self.n})")
         if commands.shape[0] < 1:
@@ -121,7 +123,8 @@ class HandoffRollout:
         """Roll h_r through U (k, n) to the handoff (eq:roll_step, eq:roll_delta).
 
         Raises:
-            RolloutError: malformed state or commands, k < 1, commands outside the limits.
+            RolloutError: malformed state or commands, k < 1, commands outside the limits, a
+                request state whose position or last command u_{r-1} lies outside the limits.
         """
         self._check_state(state)
         commands = self._check_commands(commands)
@@ -151,11 +154,11 @@ class HandoffRollout:
             last_command: (B, n) u_{r-1} of each request.
             commands: (B, k, n) outgoing commands of each request.
         """
-        commands = np.asarray(commands, dtype=np.float64)
+        commands = real_array(commands, "batched commands", RolloutError)
         if commands.ndim != 3 or commands.shape[2] != self.n:
             raise RolloutError(f"batched commands have shape {commands.shape}, expected (B, k, {self.n})")
         batch = commands.shape[0]
-        arrays = [np.asarray(x, dtype=np.float64) for x in (q, v, a, last_command)]
+        arrays = [real_array(x, name, RolloutError) for name, x in zip(("q", "v", "a", "last_command"), (q, v, a, last_command))]
         for name, x in zip(("q", "v", "a", "last_command"), arrays):
             if x.shape != (batch, self.n):
                 raise RolloutError(f"{name} has shape {x.shape}, expected ({batch}, {self.n})")

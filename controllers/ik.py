@@ -54,7 +54,7 @@ import qpsolvers
 import scipy.sparse
 from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
-from controllers.errors import ControllerError
+from controllers.errors import real_array
 from controllers.safety import (
     Clamp,
     CollisionChecker,
@@ -214,18 +214,6 @@ def _where(mask: np.ndarray) -> str:
         return "the input"
     found = [tuple(int(i) for i in index) if len(index) > 1 else int(index[0]) for index in np.argwhere(mask)[:5]]
     return f"index {found[0]}" if len(found) == 1 else f"indices {found}"
-
-
-def _as_float64(values, what: str, error: type[ControllerError]) -> np.ndarray:
-    """`values` as a float64 array, or `error` naming what it is when it is not numeric (strings,
-    None, ragged sequences, complex numbers)."""
-    try:
-        array = np.asarray(values)
-        if array.dtype.kind not in "iuf":
-            raise TypeError(f"dtype {array.dtype}")
-        return array.astype(np.float64, copy=False)
-    except (TypeError, ValueError) as exc:
-        raise error(f"{what} is not an array of real numbers ({type(values).__name__}: {exc})") from None
 
 
 def rotation_angle(r_target: np.ndarray, r: np.ndarray) -> float:
@@ -507,7 +495,7 @@ class ChunkIK:
         return self._check_seed(seed)[0]
 
     def _check_seed(self, seed: np.ndarray) -> tuple[np.ndarray, float]:
-        seed = _as_float64(seed, "seed", InvalidSeedError)
+        seed = real_array(seed, "seed", InvalidSeedError)
         spec = self.spec
         if seed.shape != (spec.n,):
             raise InvalidSeedError(f"seed has shape {seed.shape}, expected ({spec.n},) for {spec.name}")
@@ -535,7 +523,7 @@ class ChunkIK:
         return [self.spec.channel_names[i] for i in np.flatnonzero(mask)]
 
     def _check_chunk(self, chunk: np.ndarray, width: int, what: str) -> np.ndarray:
-        chunk = _as_float64(chunk, what, InvalidChunkError)
+        chunk = real_array(chunk, what, InvalidChunkError)
         if chunk.ndim != 2 or chunk.shape[1] != width or chunk.shape[0] == 0:
             raise InvalidChunkError(
                 f"{what} has shape {chunk.shape}, expected (H, {width}) with H >= 1 for {self.spec.name}"

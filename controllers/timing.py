@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
 
-from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError
+from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError, real_array
 from controllers.extrema import acceleration_bound, phase_position_range, position_range_bound, profile_phases
 from robots.spec import POSITION_SLACK, RobotSpec
 
@@ -116,9 +116,8 @@ class JointTiming:
         self._exact_everywhere = exact_everywhere
         rate_bounds = np.stack([self._v_max, self._a_max]) * (1 + _BOUND_SLACK)
         self._q_low, self._q_high = self._q_min - POSITION_SLACK, self._q_max + POSITION_SLACK
-        largest = np.full(self.n, np.finfo(np.float64).max)
-        self._state_low = np.stack([self._q_low, -rate_bounds[0], -rate_bounds[1], -largest])
-        self._state_high = np.stack([self._q_high, rate_bounds[0], rate_bounds[1], largest])
+        self._state_low = np.stack([self._q_low, -rate_bounds[0], -rate_bounds[1], self._q_low])
+        self._state_high = np.stack([self._q_high, rate_bounds[0], rate_bounds[1], self._q_high])
         self._zeros = [0.0] * self.n
         self._scratch: list[Trajectory] = []  # one per cycle of run_checked
         # Constants of the braking-speed bound in stream_velocity.
@@ -130,7 +129,7 @@ class JointTiming:
 
     def check_target(self, target: np.ndarray, *, name: str = "target") -> np.ndarray:
         """Return the target as float64 (n,), or raise InvalidTargetError naming the problem."""
-        target = np.asarray(target, dtype=np.float64)
+        target = real_array(target, name, InvalidTargetError)
         if target.shape != (self.n,):
             raise InvalidTargetError(f"{name} has shape {target.shape}, expected ({self.n},)")
         bad = ~np.isfinite(target)
@@ -138,15 +137,12 @@ class JointTiming:
             raise InvalidTargetError(f"{name} is non-finite at channels {self._names(bad)}")
         outside = (target < self._q_low) | (target > self._q_high)
         if outside.any():
-            detail = "; ".join(
-                f"{self.spec.channel_names[i]}={target[i]:.6g} not in [{self._q_min[i]:.6g}, {self._q_max[i]:.6g}]"
-                for i in np.flatnonzero(outside)
-            )
-            raise InvalidTargetError(f"{name} outside the position limits: {detail}")
+            raise InvalidTargetError(f"{name} outside the position limits: {self.spec.describe_outside(target, outside)}")
         return target
 
     def check_state(self, state: ServoState) -> None:
-        """Raise InvalidStateError unless the state is finite, of shape (n,), within limits."""
+        """Raise InvalidStateError unless the state is finite, of shape (n,), within limits: q and
+        the last command u_{j-1} inside the position limits, v and a within theirs."""
         try:
             stacked = np.array([state.q, state.v, state.a, state.command], dtype=np.float64)
         except (TypeError, ValueError):  # ragged fields: named below
@@ -156,7 +152,7 @@ class JointTiming:
             if ((stacked >= self._state_low) & (stacked <= self._state_high)).all():
                 return
         fields = ("q", "v", "a", "command")
-        values = [np.asarray(getattr(state, field)) for field in fields]
+        values = [real_array(getattr(state, field), f"state.{field}", InvalidStateError) for field in fields]
         for field, value in zip(fields, values):
             if value.shape != (self.n,):
                 raise InvalidStateError(f"state.{field} has shape {value.shape}, expected ({self.n},)")
@@ -168,9 +164,11 @@ class JointTiming:
         if over.any():
             row = int(np.argmax(over.any(axis=1)))
             raise InvalidStateError(f"state.{'va'[row]} exceeds its limit at channels {self._names(over[row])}")
-        outside = (stacked[0] < self._q_low) | (stacked[0] > self._q_high)
-        if outside.any():
-            raise InvalidStateError(f"state.q outside the position limits at channels {self._names(outside)}")
+        for row, field in ((0, "q"), (3, "command")):
+            outside = (stacked[row] < self._q_low) | (stacked[row] > self._q_high)
+            if outside.any():
+                detail = self.spec.describe_outside(stacked[row], outside)
+                raise InvalidStateError(f"state.{field} outside the position limits: {detail}")
 
     def _names(self, mask: np.ndarray) -> list[str]:
         return [self.spec.channel_names[i] for i in np.flatnonzero(mask)]

@@ -6,6 +6,8 @@ prediction, and the end effectors within 2 mm. The rollout's prediction equals t
 setpoint state exactly: both run the same Ruckig parameterization.
 """
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -116,3 +118,41 @@ def test_bad_request_state_is_rejected(panda):
     broken = ServoState(q=state.q, v=np.full(8, np.inf), a=state.a, command=state.command)
     with pytest.raises(RolloutError, match="request state: state.v is non-finite"):
         rollout.roll(broken, np.tile(panda.spec.home, (2, 1)))
+
+
+@pytest.mark.parametrize("field", ["q", "command"])
+def test_a_request_state_outside_the_limits_is_rejected_with_its_excess(panda, field):
+    """The last command u_{r-1} is part of the state: one beyond a limit is rejected like q, and
+    the message shows the value to every digit and by how much it is out."""
+    rollout = HandoffRollout(panda)
+    state = ServoState.at_rest(panda.spec.home)
+    outside = panda.spec.home.copy()
+    outside[0] = panda.spec.position_max[0] + 3e-7  # 2.8973003: "2.8973" at 6 digits
+    broken = dataclasses.replace(state, **{field: outside})
+    message = rf"request state: state\.{field} outside the position limits: joint1=2\.8973003 not in \[-2\.8973, 2\.8973\] \(3\.0e-07 above\)"
+    with pytest.raises(RolloutError, match=message):
+        rollout.roll(broken, np.tile(panda.spec.home, (2, 1)))
+    within_slack = panda.spec.home.copy()
+    within_slack[0] = panda.spec.position_max[0] + 5e-8  # round-off within POSITION_SLACK passes
+    rollout.roll(dataclasses.replace(state, **{field: within_slack}), np.tile(panda.spec.home, (2, 1)))
+
+
+@pytest.mark.parametrize(
+    "commands", [np.zeros((2, 8)).astype(str), [[0.0] * 8, [0.0] * 7], np.full((2, 8), None), np.zeros((2, 8), complex)]
+)
+def test_non_numeric_commands_raise_the_rollouts_error(panda, commands):
+    rollout = HandoffRollout(panda)
+    with pytest.raises(RolloutError, match="not an array of real numbers"):
+        rollout.roll(ServoState.at_rest(panda.spec.home), commands)
+    with pytest.raises(RolloutError, match="not an array of real numbers"):
+        rollout.roll_batch(*np.zeros((4, 1, 8)), commands=np.full((1, 2, 8), "a"))
+
+
+def test_target_limit_errors_show_the_excess(panda):
+    from controllers.errors import InvalidTargetError
+    from controllers.timing import JointTiming
+
+    target = panda.spec.home.copy()
+    target[3] = panda.spec.position_min[3] - 1.5e-7
+    with pytest.raises(InvalidTargetError, match=r"joint4=-3\.07180015 not in \[-3\.0718, -0\.0698\] \(1\.5e-07 below\)"):
+        JointTiming(panda.spec).check_target(target)

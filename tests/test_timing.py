@@ -91,7 +91,7 @@ def test_streamed_targets_keep_the_robot_moving(timing, panda):
     [
         (lambda t: t[:5], r"shape \(5,\)"),
         (lambda t: np.where(np.arange(8) == 2, np.nan, t), "non-finite at channels \\['joint3'\\]"),
-        (lambda t: np.where(np.arange(8) == 0, 3.0, t), "joint1=3 not in"),
+        (lambda t: np.where(np.arange(8) == 0, 3.0, t), r"joint1=3.0 not in \[-2.8973, 2.8973\] \(1.0e-01 above\)"),
         (lambda t: np.where(np.arange(8) == 7, 0.05, t), "gripper=0.05 not in"),
     ],
 )
