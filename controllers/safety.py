@@ -179,8 +179,22 @@ class CollisionChecker:
         return out
 
     def distance(self, data: mujoco.MjData) -> float:
-        """The smallest pair distance, m, capped at `cap` (`cap` when there are no pairs)."""
-        return float(self.pair_distances(data).min(initial=self.cap))
+        """The smallest pair distance, m, capped at `cap` (`cap` when there are no pairs); the
+        same number as the minimum of `pair_distances`.
+
+        Pairs are computed in the order of their lower bounds, and the search stops at the first
+        pair whose bound is positive and not below the smallest distance found: no later pair can
+        come closer (a positive bound is a lower bound of the distance itself)."""
+        bounds = self.lower_bounds(data)
+        model, fromto = self.model, self._fromto
+        best = self.cap
+        for p in np.argsort(bounds, kind="stable").tolist():
+            bound = bounds[p]
+            if bound > 0.0 and bound >= best:
+                break
+            g1, g2 = self.pairs[p]
+            best = min(best, mujoco.mj_geomDistance(model, data, g1, g2, self.cap, fromto))
+        return float(best)
 
 
 # ---------------------------------------------------------------------------------- the report

@@ -305,6 +305,10 @@ def test_checker_lower_bounds_never_exceed_distances(iks, robot):
         exact = [mujoco.mj_geomDistance(ik.model, data, g1, g2, 10.0, fromto) for g1, g2 in checker.pairs]
         assert np.all(bounds <= np.maximum(exact, 0.0) + 1e-9)
         np.testing.assert_allclose(checker.pair_distances(data), np.minimum(exact, 10.0))
+        # the early-stopping smallest distance is the minimum over all pairs, bit for bit,
+        # here and with the IK's own cap (where most pairs are beyond it)
+        assert checker.distance(data) == checker.pair_distances(data).min()
+        assert ik.checker.distance(data) == ik.checker.pair_distances(data).min()
 
 
 def test_table_spec_is_validated(panda):
