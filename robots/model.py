@@ -80,6 +80,7 @@ class Robot:
 
     def __init__(self, spec: RobotSpec):
         self.spec = spec
+        self._limits = (spec.position_min, spec.position_max)  # (n,) each
         self._description = self._resolve_description()
         self.pin_model = self._build_pinocchio()
         self.pin_data = self.pin_model.createData()
@@ -233,6 +234,9 @@ class Robot:
     def check_configuration(self, q: np.ndarray, *, name: str = "q", tolerance: float = 0.0) -> np.ndarray:
         """Return q as float64 (n,), or raise ConfigurationError naming the problem."""
         q = np.asarray(q, dtype=np.float64)
+        low, high = self._limits
+        if q.shape == low.shape and ((q >= low - tolerance) & (q <= high + tolerance)).all():
+            return q  # the common case in one comparison (NaN never passes it)
         if q.shape != (self.spec.n,):
             raise ConfigurationError(f"{name} has shape {q.shape}, expected ({self.spec.n},) for {self.spec.name}")
         if not np.all(np.isfinite(q)):
