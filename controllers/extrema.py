@@ -74,6 +74,13 @@ def position_range_bound(
         on some piece (Ruckig broke its own acceleration limit) gets (-inf, inf), so that the
         caller checks it exactly.
     """
+    top = mirrored_range_bound(samples, step, accel)
+    return -top[1], top[0]
+
+
+def mirrored_range_bound(samples: np.ndarray, step: np.ndarray, accel: np.ndarray) -> np.ndarray:
+    """`position_range_bound` as (2, ..., n): the bound on the highest x, then on the highest -x
+    (minus the lowest x), so that a caller compares both with [x_max; -x_min] at once."""
     # the upper bounds of x and of -x at once, on a leading axis of length 2
     mirrored = samples * _MIRROR.reshape((2,) + (1,) * samples.ndim)
     p0, v0 = mirrored[..., :-1, 0, :], mirrored[..., :-1, 1, :]
@@ -81,15 +88,13 @@ def position_range_bound(
     h = step[..., None, None]
     accel = accel[..., None, :]
     swing = accel * h
-    half = swing * h * 0.5
     slope = v0 - vf + swing  # of F - G, positive when the premise holds
     # t* where F = G: max(p0, pf, F(t*)) bounds p whether t* lies in [0, h] or not
-    t = (pf - p0 - vf * h + half) / slope
+    t = (pf - p0 - vf * h + swing * (h * 0.5)) / slope
     top = np.maximum(np.maximum(p0, pf), p0 + t * (v0 + t * (accel * 0.5))).max(axis=-2)
-    holds = (slope > 0.0).all(axis=(0, -2))
-    if not holds.all():
-        top = np.where(holds, top, np.inf)
-    return -top[1], top[0]
+    if not (slope > 0.0).all():
+        top = np.where((slope > 0.0).all(axis=(0, -2)), top, np.inf)
+    return top
 
 
 def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.ndarray:
@@ -102,7 +107,7 @@ def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.
     pre-phase counts only when it lasts (an unused one holds no state): in its slot stands a copy
     of a phase that counts, which adds no new point to the range.
     """
-    rows = []
+    flat: list[float] = []  # row after row, one flat list: far cheaper for numpy than nested lists
     for trajectory, dofs in selection:
         section = trajectory.profiles[0]
         for dof in dofs:
@@ -125,28 +130,34 @@ def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.
                 a.append(a[0])
                 j += (j[0], j[0])
                 t += (t[0], t[0])
-            rows.append((p, v, a, j, t))
-    return np.array(rows, dtype=np.float64).reshape(len(rows), 5, PHASES)
+            flat += p
+            flat += v
+            flat += a
+            flat += j
+            flat += t
+    return np.array(flat, dtype=np.float64).reshape(-1, 5, PHASES)
 
 
 def phase_position_range(phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact lowest and highest position over phases (m, 5, PHASES) from `profile_phases`,
     shapes (m,) each: every phase's ends and the zeros of its velocity inside it."""
-    p0, v0, a0, jerk, duration = phases.transpose(1, 0, 2)
+    p0, v0, a0, jerk, duration = phases[:, 0], phases[:, 1], phases[:, 2], phases[:, 3], phases[:, 4]
+    # a candidate that does not exist is NaN (no jerk, no real root, no acceleration), so that
+    # the window test below drops it with those outside the phase
     has_jerk = np.abs(jerk) > _EPS
-    safe_jerk = np.where(has_jerk, jerk, 1.0)
+    jerk_or_nan = np.where(has_jerk, jerk, np.nan)
     discriminant = a0 * a0 - 2.0 * jerk * v0
-    root = np.sqrt(np.maximum(discriminant, 0.0))
-    linear = ~has_jerk & (np.abs(a0) > _EPS)
+    root = np.sqrt(np.where(discriminant >= 0.0, discriminant, np.nan))
+    linear_a0 = np.where(has_jerk | (np.abs(a0) <= _EPS), np.nan, a0)
     # candidate times (5, m, PHASES): where v = 0 (two roots, or one without jerk), both ends
-    t = np.array([
-        (-a0 + root) / safe_jerk, (-a0 - root) / safe_jerk, -v0 / np.where(linear, a0, 1.0),
-        duration, np.zeros_like(duration),
-    ])  # fmt: skip
-    valid = (t >= 0.0) & (t <= duration)
-    real = has_jerk & (discriminant >= 0.0)
-    valid[:3] &= np.array([real, real, linear])
-    t = np.where(valid, t, 0.0)
+    t = np.empty((5,) + p0.shape)
+    minus_a0 = np.negative(a0)
+    np.divide(minus_a0 + root, jerk_or_nan, out=t[0])
+    np.divide(minus_a0 - root, jerk_or_nan, out=t[1])
+    np.divide(np.negative(v0), linear_a0, out=t[2])
+    t[3] = duration
+    t[4] = 0.0
+    t = np.where((t >= 0.0) & (t <= duration), t, 0.0)
     value = p0 + t * (v0 + t * (a0 / 2.0 + t * jerk / 6.0))
     # an invalid candidate became t = 0, the phase's start, itself a candidate
     return value.min(axis=(0, 2)), value.max(axis=(0, 2))

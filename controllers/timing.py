@@ -23,7 +23,7 @@ import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError, real_array
-from controllers.extrema import acceleration_bound, phase_position_range, position_range_bound, profile_phases
+from controllers.extrema import acceleration_bound, mirrored_range_bound, phase_position_range, profile_phases
 from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
@@ -119,6 +119,9 @@ class JointTiming:
         self._state_low = np.stack([self._q_low, -rate_bounds[0], -rate_bounds[1], self._q_low])
         self._state_high = np.stack([self._q_high, rate_bounds[0], rate_bounds[1], self._q_high])
         self._zeros = [0.0] * self.n
+        self._mirrored_limits = np.stack([self._q_max, -self._q_min])[:, None, :]  # (2, 1, n)
+        # position limits widened by each slack that _first_outside is asked for
+        self._slack_limits = {s: (self._q_min - s, self._q_max + s) for s in (PREFERRED_SLACK, POSITION_SLACK)}
         self._scratch: list[Trajectory] = []  # one per cycle of run_checked
         # Constants of the braking-speed bound in stream_velocity.
         self._lag = self._a_max / (2 * self._j_max)
@@ -336,16 +339,16 @@ class JointTiming:
         if self._exact_everywhere:
             near = np.ones((count, n), dtype=bool)
         else:
-            data = np.fromiter(samples, np.float64, len(samples)).reshape(count, 2 * SEGMENTS + 3, n)
-            low, high = position_range_bound(
+            data = np.array(samples).reshape(count, 2 * SEGMENTS + 3, n)
+            top = mirrored_range_bound(
                 data[:, :-1].reshape(count, SEGMENTS + 1, 2, n),
-                np.array(durations) * (1.0 / SEGMENTS),
+                np.array([duration * (1.0 / SEGMENTS) for duration in durations]),
                 acceleration_bound(data[:, -1], self._a_max),
             )
-            inside = (low >= self._q_min) & (high <= self._q_max)
+            inside = top <= self._mirrored_limits  # (2, count, n): below q_max, above q_min
             if inside.all():
                 return _NONE_CHECKED
-            near = ~inside
+            near = ~(inside[0] & inside[1])
         cycles, dofs = np.nonzero(near)
         groups: dict[int, list[int]] = {}
         for cycle, dof in zip(cycles.tolist(), dofs.tolist()):
@@ -361,7 +364,8 @@ class JointTiming:
         limits by more than `slack` (rad or m), or None when all stay inside."""
         if not dofs.size:
             return None
-        inside = (low >= self._q_min[dofs] - slack) & (high <= self._q_max[dofs] + slack)
+        q_low, q_high = self._slack_limits[slack]
+        inside = (low >= q_low[dofs]) & (high <= q_high[dofs])
         if inside.all():
             return None
         return int(cycles[np.argmin(inside)])
