@@ -74,26 +74,45 @@ def position_range_bound(
         on some piece (Ruckig broke its own acceleration limit) gets (-inf, inf), so that the
         caller checks it exactly.
     """
-    top = mirrored_range_bound(samples, step, accel)
+    *batch, times, _, n = samples.shape
+    states = samples.reshape(-1, times, 2, n).transpose(2, 1, 0, 3).reshape(2 * times, -1)
+    columns = states.shape[1]
+    top = piece_range_bound(
+        states,
+        np.repeat(np.reshape(step, -1), n),
+        np.broadcast_to(accel, (*batch, n)).reshape(columns),
+    ).max(axis=1)
+    top = top.reshape(2, *batch, n)
     return -top[1], top[0]
 
 
-def mirrored_range_bound(samples: np.ndarray, step: np.ndarray, accel: np.ndarray) -> np.ndarray:
-    """`position_range_bound` as (2, ..., n): the bound on the highest x, then on the highest -x
-    (minus the lowest x), so that a caller compares both with [x_max; -x_min] at once."""
+def piece_range_bound(states: np.ndarray, step: np.ndarray, accel: np.ndarray) -> np.ndarray:
+    """The bound of `position_range_bound` on each piece, in the layout that the hot path builds
+    without copies: m independent stretches (a degree of freedom of a trajectory each), one per
+    column, so that every operation runs over whole contiguous rows.
+
+    Args:
+        states: (2 (S + 1), m) positions at times 0, h, ..., S h, then the velocities at those
+            times.
+        step: (m,) h of each stretch (s).
+        accel: (m,) bound on |a| over each stretch (`acceleration_bound`).
+
+    Returns:
+        (2, S, m): on each piece, a bound on the highest x, then one on the highest -x (minus the
+        lowest x); inf on every piece of a stretch whose premise fails on one of them.
+    """
+    pieces = states.shape[0] // 2 - 1
     # the upper bounds of x and of -x at once, on a leading axis of length 2
-    mirrored = samples * _MIRROR.reshape((2,) + (1,) * samples.ndim)
-    p0, v0 = mirrored[..., :-1, 0, :], mirrored[..., :-1, 1, :]
-    pf, vf = mirrored[..., 1:, 0, :], mirrored[..., 1:, 1, :]
-    h = step[..., None, None]
-    accel = accel[..., None, :]
-    swing = accel * h
+    mirrored = states * _MIRROR[:, None, None]
+    p0, pf = mirrored[:, :pieces], mirrored[:, 1 : pieces + 1]
+    v0, vf = mirrored[:, pieces + 1 : -1], mirrored[:, pieces + 2 :]
+    swing = accel * step
     slope = v0 - vf + swing  # of F - G, positive when the premise holds
     # t* where F = G: max(p0, pf, F(t*)) bounds p whether t* lies in [0, h] or not
-    t = (pf - p0 - vf * h + swing * (h * 0.5)) / slope
-    top = np.maximum(np.maximum(p0, pf), p0 + t * (v0 + t * (accel * 0.5))).max(axis=-2)
+    t = (pf - p0 - vf * step + swing * (step * 0.5)) / slope
+    top = np.maximum(np.maximum(p0, pf), p0 + t * (v0 + t * (accel * 0.5)))
     if not (slope > 0.0).all():
-        top = np.where((slope > 0.0).all(axis=(0, -2)), top, np.inf)
+        top[:, :, ~(slope > 0.0).all(axis=(0, 1))] = np.inf
     return top
 
 
@@ -135,7 +154,7 @@ def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.
             flat += a
             flat += j
             flat += t
-    return np.array(flat, dtype=np.float64).reshape(-1, 5, PHASES)
+    return np.fromiter(flat, np.float64, len(flat)).reshape(-1, 5, PHASES)
 
 
 def phase_position_range(phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

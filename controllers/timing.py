@@ -23,12 +23,12 @@ import numpy as np
 from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError, real_array
-from controllers.extrema import acceleration_bound, mirrored_range_bound, phase_position_range, profile_phases
+from controllers.extrema import acceleration_bound, phase_position_range, piece_range_bound, profile_phases
 from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
 _BOUND_SLACK = 1e-6
-#: Equal pieces of a trajectory that `position_range_bound` bounds one by one.
+#: Equal pieces of a trajectory that `piece_range_bound` bounds one by one.
 SEGMENTS = 2
 #: `JointTiming._exact_ranges` when no degree of freedom needs the exact range.
 _NONE_CHECKED = (np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp), np.empty(0), np.empty(0))
@@ -90,6 +90,50 @@ class CyclePlan:
         return ServoState(q=q, v=v, a=a, command=self.target)
 
 
+class _Samples:
+    """What `piece_range_bound` needs of trajectories, gathered one trajectory after another in
+    its layout: q and v at SEGMENTS + 1 equally spaced times from each one's start to its end,
+    its initial acceleration and the time between samples, one column per degree of freedom.
+
+    Attributes:
+        count: the trajectories added.
+    """
+
+    __slots__ = ("count", "_rows", "_a0", "_steps", "_n")
+
+    def __init__(self, n: int):
+        self.count = 0
+        self._rows: list[list[float]] = [[] for _ in range(2 * SEGMENTS + 2)]  # q at each time, then v
+        self._a0: list[float] = []
+        self._steps: list[float] = []
+        self._n = n
+
+    def add(self, start: list[list[float]], trajectory: Trajectory) -> None:
+        """Sample `trajectory`, which starts at `start` [q, v, a] (lists of n)."""
+        duration, rows = trajectory.duration, self._rows
+        rows[0] += start[0]
+        rows[SEGMENTS + 1] += start[1]
+        for i in range(1, SEGMENTS + 1):
+            q, v, _ = trajectory.at_time(duration * (i / SEGMENTS))
+            rows[i] += q
+            rows[SEGMENTS + 1 + i] += v
+        self._a0 += start[2]
+        self._steps += [duration * (1.0 / SEGMENTS)] * self._n
+        self.count += 1
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """states (2 SEGMENTS + 2, m), a0 (m,), step (m,) (s), m = count n, from one copy."""
+        flat: list[float] = []
+        for row in self._rows:
+            flat += row
+        flat += self._a0
+        flat += self._steps
+        data = np.fromiter(flat, np.float64, len(flat))
+        m = self.count * self._n
+        rows = len(self._rows)
+        return data[: rows * m].reshape(rows, m), data[rows * m : (rows + 1) * m], data[(rows + 1) * m :]
+
+
 class JointTiming:
     """Plans each control cycle's Ruckig trajectory within a robot's limits.
 
@@ -119,7 +163,7 @@ class JointTiming:
         self._state_low = np.stack([self._q_low, -rate_bounds[0], -rate_bounds[1], self._q_low])
         self._state_high = np.stack([self._q_high, rate_bounds[0], rate_bounds[1], self._q_high])
         self._zeros = [0.0] * self.n
-        self._mirrored_limits = np.stack([self._q_max, -self._q_min])[:, None, :]  # (2, 1, n)
+        self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # see _tiled
         # position limits widened by each slack that _first_outside is asked for
         self._slack_limits = {s: (self._q_min - s, self._q_max + s) for s in (PREFERRED_SLACK, POSITION_SLACK)}
         self._scratch: list[Trajectory] = []  # one per cycle of run_checked
@@ -224,7 +268,7 @@ class JointTiming:
         end = [np.asarray(x, dtype=np.float64).tolist() for x in (state.q, state.v, state.a)]
         first = 0
         while first < k:
-            starts, samples, durations, failure = [], [], [], None
+            starts, samples, failure = [], _Samples(self.n), None
             inp.synchronization = Synchronization.Time
             for i in range(first, k):
                 trajectory = self._scratch[i]
@@ -237,9 +281,9 @@ class JointTiming:
                     failure = error
                     break
                 starts.append(end)
-                durations.append(self._sample(samples, end, trajectory))
+                samples.add(end, trajectory)
                 end = trajectory.at_time(self._cycle_end)
-            checked = self._exact_ranges(self._scratch[first:], samples, durations)
+            checked = self._exact_ranges(self._scratch[first:], samples)
             rejected = self._first_outside(*checked, PREFERRED_SLACK)
             if rejected is None:
                 if failure is not None:
@@ -260,21 +304,6 @@ class JointTiming:
             raise TrajectoryError(
                 f"Ruckig returned {result} for target {target} from q {list(self._input.current_position)}"
             )
-
-    @staticmethod
-    def _sample(samples: list[float], start: list[list[float]], trajectory: Trajectory) -> float:
-        """Append to `samples` what `position_range_bound` needs of a trajectory from `start`
-        [q, v, a]: q and v at SEGMENTS + 1 equally spaced times from its start to its end, then
-        a at its start, (2 SEGMENTS + 3) n numbers. Return its duration (s)."""
-        duration = trajectory.duration
-        samples += start[0]
-        samples += start[1]
-        for i in range(1, SEGMENTS + 1):
-            q, v, _ = trajectory.at_time(duration * (i / SEGMENTS))
-            samples += q
-            samples += v
-        samples += start[2]
-        return duration
 
     def _solve(
         self,
@@ -304,9 +333,9 @@ class JointTiming:
             inp.target_velocity = target_velocity
             inp.synchronization = synchronization
             self._calculate(trajectory, target)
-            samples: list[float] = []
-            duration = self._sample(samples, start, trajectory)
-            checked = self._exact_ranges([trajectory], samples, [duration])
+            samples = _Samples(self.n)
+            samples.add(start, trajectory)
+            checked = self._exact_ranges([trajectory], samples)
             if self._first_outside(*checked, PREFERRED_SLACK) is None:
                 return
         if self._first_outside(*checked, POSITION_SLACK) is None:  # at rest, unsynchronized: round-off only
@@ -317,38 +346,31 @@ class JointTiming:
         )
 
     def _exact_ranges(
-        self, trajectories: list[Trajectory], samples: list[float], durations: list[float]
+        self, trajectories: list[Trajectory], samples: "_Samples"
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The exact position ranges of the degrees of freedom that could reach a limit within
-        the first len(durations) trajectories.
+        the first `samples.count` trajectories.
 
-        `position_range_bound` decides which could, from each trajectory's states at SEGMENTS + 1
-        equally spaced times (`samples`, from `_sample`, one trajectory after another); only
-        those get the exact range of their jerk profiles, all in one computation (every degree of
-        freedom of every trajectory when `exact_everywhere`).
-
-        Args:
-            durations: the trajectories' durations (s).
+        `piece_range_bound` decides which could, from each trajectory's states at SEGMENTS + 1
+        equally spaced times (`samples`); only those get the exact range of their jerk profiles,
+        all in one computation (every degree of freedom of every trajectory when
+        `exact_everywhere`).
 
         Returns:
             cycles, dofs: the index in `trajectories` and the degree of freedom of each one
                 checked, in order of trajectory, then degree of freedom.
             low, high: their exact ranges.
         """
-        count, n = len(durations), self.n
+        count, n = samples.count, self.n
         if self._exact_everywhere:
             near = np.ones((count, n), dtype=bool)
         else:
-            data = np.array(samples).reshape(count, 2 * SEGMENTS + 3, n)
-            top = mirrored_range_bound(
-                data[:, :-1].reshape(count, SEGMENTS + 1, 2, n),
-                np.array([duration * (1.0 / SEGMENTS) for duration in durations]),
-                acceleration_bound(data[:, -1], self._a_max),
-            )
-            inside = top <= self._mirrored_limits  # (2, count, n): below q_max, above q_min
+            states, a0, step = samples.arrays()
+            a_max, limits = self._tiled(count)
+            inside = piece_range_bound(states, step, acceleration_bound(a0, a_max)) <= limits
             if inside.all():
                 return _NONE_CHECKED
-            near = ~(inside[0] & inside[1])
+            near = ~inside.all(axis=(0, 1)).reshape(count, n)
         cycles, dofs = np.nonzero(near)
         groups: dict[int, list[int]] = {}
         for cycle, dof in zip(cycles.tolist(), dofs.tolist()):
@@ -356,6 +378,15 @@ class JointTiming:
         selection = [(trajectories[cycle], group) for cycle, group in groups.items()]
         low, high = phase_position_range(profile_phases(selection))
         return cycles, dofs, low, high
+
+    def _tiled(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """a_max (count n,) and the limits [q_max; -q_min] (2, 1, count n) that `count`
+        trajectories' bounds (`piece_range_bound`, columns trajectory by trajectory) meet."""
+        tiles = self._tiles.get(count)
+        if tiles is None:
+            limits = np.stack([np.tile(self._q_max, count), -np.tile(self._q_min, count)])[:, None, :]
+            tiles = self._tiles[count] = (np.tile(self._a_max, count), limits)
+        return tiles
 
     def _first_outside(
         self, cycles: np.ndarray, dofs: np.ndarray, low: np.ndarray, high: np.ndarray, slack: float
