@@ -81,6 +81,8 @@ class Robot:
     def __init__(self, spec: RobotSpec):
         self.spec = spec
         self._limits = (spec.position_min, spec.position_max)  # (n,) each
+        # the limits that kinematics accept, widened by POSITION_SLACK
+        self._slack_limits = (spec.position_min - POSITION_SLACK, spec.position_max + POSITION_SLACK)
         self._description = self._resolve_description()
         self.pin_model = self._build_pinocchio()
         self.pin_data = self.pin_model.createData()
@@ -267,14 +269,15 @@ class Robot:
 
     def fk_with_velocity(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`fk` and `fk_velocity` from one kinematics pass: (n_ee, 4, 4) and (n_ee, 6)."""
-        q = self.check_configuration(q, tolerance=POSITION_SLACK)
-        pin.forwardKinematics(self.pin_model, self.pin_data, self._selection @ q, self._selection @ v)
-        pin.updateFramePlacements(self.pin_model, self.pin_data)
+        q = np.asarray(q, dtype=np.float64)
+        low, high = self._slack_limits
+        if not (q.shape == low.shape and ((q >= low) & (q <= high)).all()):  # NaN never passes
+            q = self.check_configuration(q, tolerance=POSITION_SLACK)  # raises, naming the problem
+        model, data = self.pin_model, self.pin_data
+        pin.forwardKinematics(model, data, self._selection @ q, self._selection @ v)
         frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        poses = np.stack([self.pin_data.oMf[f].homogeneous for f in self._ee_frame_ids])
-        velocities = np.stack(
-            [pin.getFrameVelocity(self.pin_model, self.pin_data, f, frame).vector for f in self._ee_frame_ids]
-        )
+        poses = np.array([pin.updateFramePlacement(model, data, f).homogeneous for f in self._ee_frame_ids])
+        velocities = np.array([pin.getFrameVelocity(model, data, f, frame).vector for f in self._ee_frame_ids])
         return poses, velocities
 
     def jacobians(self, q: np.ndarray) -> np.ndarray:
