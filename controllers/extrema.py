@@ -38,6 +38,7 @@ beyond a limit, so a degree of freedom the bound keeps inside a limit also passe
 
 from __future__ import annotations
 
+import itertools
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -125,8 +126,13 @@ def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.
     The seven profile phases always count (a zero-length one is its start point); a braking
     pre-phase counts only when it lasts (an unused one holds no state): in its slot stands a copy
     of a phase that counts, which adds no new point to the range.
+
+    The array is a view of one laid out field by field, (5, m, PHASES), so that each field is
+    contiguous for `phase_position_range`.
     """
-    flat: list[float] = []  # row after row, one flat list: far cheaper for numpy than nested lists
+    # one flat list per field, copied at once: far cheaper for numpy than nested lists
+    fields: tuple[list[float], ...] = ([], [], [], [], [])
+    positions, velocities, accelerations, jerks, durations = fields
     for trajectory, dofs in selection:
         section = trajectory.profiles[0]
         for dof in dofs:
@@ -149,18 +155,19 @@ def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.
                 a.append(a[0])
                 j += (j[0], j[0])
                 t += (t[0], t[0])
-            flat += p
-            flat += v
-            flat += a
-            flat += j
-            flat += t
-    return np.fromiter(flat, np.float64, len(flat)).reshape(-1, 5, PHASES)
+            positions += p
+            velocities += v
+            accelerations += a
+            jerks += j
+            durations += t
+    flat = np.fromiter(itertools.chain(*fields), np.float64, 5 * len(positions))
+    return flat.reshape(5, -1, PHASES).transpose(1, 0, 2)
 
 
 def phase_position_range(phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact lowest and highest position over phases (m, 5, PHASES) from `profile_phases`,
     shapes (m,) each: every phase's ends and the zeros of its velocity inside it."""
-    p0, v0, a0, jerk, duration = phases[:, 0], phases[:, 1], phases[:, 2], phases[:, 3], phases[:, 4]
+    p0, v0, a0, jerk, duration = phases.transpose(1, 0, 2)
     # a candidate that does not exist is NaN (no jerk, no real root, no acceleration), so that
     # the window test below drops it with those outside the phase
     has_jerk = np.abs(jerk) > _EPS
