@@ -168,8 +168,7 @@ def phase_position_range(phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact lowest and highest position over phases (m, 5, PHASES) from `profile_phases`,
     shapes (m,) each: every phase's ends and the zeros of its velocity inside it."""
     p0, v0, a0, jerk, duration = phases.transpose(1, 0, 2)
-    # a candidate that does not exist is NaN (no jerk, no real root, no acceleration), so that
-    # the window test below drops it with those outside the phase
+    # a candidate that does not exist is NaN (no jerk, no real root, no acceleration)
     has_jerk = np.abs(jerk) > _EPS
     jerk_or_nan = np.where(has_jerk, jerk, np.nan)
     discriminant = a0 * a0 - 2.0 * jerk * v0
@@ -183,9 +182,10 @@ def phase_position_range(phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     np.divide(np.negative(v0), linear_a0, out=t[2])
     t[3] = duration
     t[4] = 0.0
-    t = np.where((t >= 0.0) & (t <= duration), t, 0.0)
+    # a candidate outside the phase becomes its nearer end, one that does not exist its start:
+    # both ends are candidates themselves, at exactly these times
+    t = np.minimum(np.fmax(t, 0.0), duration)
     value = p0 + t * (v0 + t * (a0 / 2.0 + t * jerk / 6.0))
-    # an invalid candidate became t = 0, the phase's start, itself a candidate
     return value.min(axis=(0, 2)), value.max(axis=(0, 2))
 
 
