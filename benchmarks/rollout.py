@@ -10,8 +10,9 @@ variants interleaved (the machine may be shared), the mean of the per-request me
 - exact: the same with the exact range of every degree of freedom (`exact_everywhere`);
 - baseline: the same rollout on `controllers.timing` and `controllers.extrema` as they were at the
   git commit `--baseline` (the last one before the bound; "-" to skip);
-- MuJoCo sim: the servo executing the same k cycles (its planning included), and "baseline sim"
-  the same servo planning with the baseline's `JointTiming`;
+- MuJoCo sim: the servo executing the same k cycles (its planning included: the honest
+  baseline of the rollout, "sim/rollout"), and "base sim" the same servo planning with the
+  baseline's `JointTiming` ("base sim/rollout": the rollout against the simulation as it was);
 - FK: one `Robot.fk_with_velocity` call.
 
 Streams: "smooth", from rest, commands moving at 30% of v_max in a fixed random direction (what
@@ -108,7 +109,8 @@ def main() -> None:
     print(f"machine: {platform.machine()} {platform.processor() or ''}, python {platform.python_version()}")
     print(f"{args.requests} requests x {args.repeats} repeats, k = {args.k}; times: mean of per-request medians")
     header = f"{'robot':6s} {'stream':7s} {'rollout':>8s} {'exact':>8s} {'baseline':>9s} {'sim':>8s} {'base sim':>9s}"
-    header += f" {'sim/rollout':>12s} {'exact/rollout':>14s} {'baseline/rollout':>17s} {'base sim/baseline':>18s} {'FK':>7s}"
+    header += f" {'sim/rollout':>12s} {'base sim/rollout':>17s} {'exact/rollout':>14s} {'baseline/rollout':>17s}"
+    header += f" {'base sim/baseline':>18s} {'FK':>7s}"
     print(header)
     for name in robots.available_robots():
         robot = robots.load_robot(name)
@@ -156,6 +158,7 @@ def main() -> None:
             base, base_sim = t.get("baseline", np.nan), t.get("base sim", np.nan)
             line = f"{name:6s} {stream:7s} {t['rollout'] * 1e6:6.0f}us {t['exact'] * 1e6:6.0f}us {base * 1e6:7.0f}us"
             line += f" {t['sim'] * 1e3:6.2f}ms {base_sim * 1e3:7.2f}ms {t['sim'] / t['rollout']:11.1f}x"
+            line += f" {base_sim / t['rollout']:16.1f}x"
             line += f" {t['exact'] / t['rollout']:13.2f}x {base / t['rollout']:16.2f}x {base_sim / base:17.1f}x"
             line += f" {t['fk'] * 1e6:5.1f}us"
             print(line + (f"  ({refused} refused requests redrawn)" if refused else ""))

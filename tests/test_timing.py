@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError
-from controllers.timing import POSITION_SLACK, JointTiming, ServoState
+from controllers.extrema import acceleration_bound, piece_range_bound, position_range_bound
+from controllers.timing import POSITION_SLACK, SEGMENTS, JointTiming, ServoState, _Samples
 
 
 @pytest.fixture(scope="module")
@@ -191,3 +192,37 @@ def test_the_range_bound_changes_no_plan(robot, seed):
         samples = [np.array([plan.at_time(t) for t in times]).tobytes() for plan in plans]
         assert plans[0].duration == plans[1].duration and samples[0] == samples[1]
     assert _CountingTiming.replanned > 0  # some first attempts left the limits mid-stream
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_rollout_layout_bounds_what_the_per_trajectory_one_does(robot, seed):
+    """The bound that run_checked computes from its column layout (`_Samples`) is the one of
+    `position_range_bound` from each trajectory's own samples, and contains every dense sample."""
+    spec = robot.spec
+    timing = JointTiming(spec)
+    rng = np.random.default_rng(seed)
+    while True:  # a stream that the servo can follow
+        state, targets = _near_limit_stream(spec, rng, 4)
+        if isinstance(_outcome(lambda: timing.run_checked(state, targets)), bytes):
+            break
+    samples, trajectories, per_trajectory = _Samples(spec.n), [], []
+    start, command = [state.q.tolist(), state.v.tolist(), state.a.tolist()], state.command
+    for target in targets:
+        trajectory = timing.plan(ServoState(*(np.array(x) for x in start), command=command), target).trajectory
+        command = target
+        samples.add(start, trajectory)
+        duration = trajectory.duration
+        states = [start[:2]] + [trajectory.at_time(duration * i / SEGMENTS)[:2] for i in range(1, SEGMENTS + 1)]
+        accel = acceleration_bound(np.array(start[2])[None], spec.acceleration_max)
+        low, high = position_range_bound(np.array(states)[None], np.array([duration / SEGMENTS]), accel)
+        per_trajectory.append((low[0], high[0]))
+        trajectories.append(trajectory)
+        start = [list(x) for x in trajectory.at_time(timing._cycle_end)]
+    states, a0, step = samples.arrays()
+    top = piece_range_bound(states, step, acceleration_bound(a0, np.tile(spec.acceleration_max, len(targets))))
+    top = top.max(axis=1).reshape(2, len(targets), spec.n)
+    for i, (trajectory, (low, high)) in enumerate(zip(trajectories, per_trajectory)):
+        np.testing.assert_allclose(top[0, i], high, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(-top[1, i], low, rtol=0, atol=1e-12)
+        dense = np.array([trajectory.at_time(t)[0] for t in np.linspace(0.0, trajectory.duration, 400)])
+        assert np.all(dense <= top[0, i] + 1e-12) and np.all(dense >= -top[1, i] - 1e-12)
