@@ -1,7 +1,9 @@
 """Evaluation: fixed-seed episode sets in the asynchronous executor, with confidence intervals.
 
 A `Method` is a policy bundle plus an execution strategy (how a new chunk joins the queued
-commands, `bicpo_wbc.merging`). Every method runs on the same episodes: episode i resets the
+commands, `bicpo_wbc.merging`), or the scripted expert (`expert_method`: the suite's planners
+that made the demonstrations, mapped with their own IK configuration; the upper bound of a
+table). Every method runs on the same episodes: episode i resets the
 suite's scene with seed (seed, i) and draws its instruction (or chain) from that state, so the
 methods face identical scenes and instructions. Per episode: success of each instruction, the
 chain depth reached, and the mean J_jump and J_trend of its handoffs (joint space, channel
@@ -34,45 +36,77 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from tqdm import tqdm
 
-from bicpo_wbc.episodes import EpisodeResult, run_episode
-from bicpo_wbc.executor import DelaySchedule, FixedDelay, RandomDelay
-from bicpo_wbc.merging import MERGES
+from bicpo_wbc.episodes import EpisodeResult, SourceFactory, expert_factory, run_episode
+from bicpo_wbc.executor import ChunkMapper, DelaySchedule, FixedDelay, RandomDelay
+from bicpo_wbc.merging import MERGES, Merge
 from bicpo_wbc.policy_source import bundle_source, policy_ik_config
-from bicpo_wbc.sim import make_scene, sample_chain, sample_task
+from bicpo_wbc.sim import Scene, make_scene, sample_chain, sample_task
+from bicpo_wbc.sim.experts import ik_config
 from bicpo_wbc.train.bundle import Bundle, load_bundle
 from controllers.ik import ChunkIK
 
 #: Simulated time a policy gets per instruction, s.
 POLICY_SECONDS = {"panda": 20.0, "aloha": 25.0}
+#: The scripted expert's row: its name, and its control cycles between requests (the stride
+#: its demonstrations were recorded with, `bicpo_wbc.episodes.expert_episode`).
+EXPERT_ROW = "scripted expert (upper bound)"
+EXPERT_HORIZON = 8
 
 
 class EvaluationError(ValueError):
-    """A bad evaluation argument: an unknown merge or table, a worker count below 1."""
+    """A bad evaluation argument: an unknown merge, table or method kind, a worker count below 1."""
 
 
 @dataclass(frozen=True)
 class Method:
-    """A row of a table: a bundle folder and how its chunks are merged at the handoff.
+    """A row of a table: a bundle folder (or the scripted expert) and how its chunks are merged
+    at the handoff.
     `sampling_steps`, when given, replaces a BICPO-VLA bundle's BicpoConfig.sampling_steps (1:
-    the paper's two expert evaluations); other kinds ignore it."""
+    the paper's two expert evaluations); other kinds ignore it. `kind` "expert" is the scripted
+    expert instead of a policy (no bundle; build it with `expert_method`).
+
+    Raises:
+        EvaluationError: an unknown kind, a policy without a bundle, an expert with one.
+    """
 
     name: str
-    bundle: Path
+    bundle: Path | None
     merge: str = "replace"
     sampling_steps: int | None = None
+    kind: Literal["policy", "expert"] = "policy"
+
+    def __post_init__(self):
+        if self.kind not in ("policy", "expert"):
+            raise EvaluationError(f"method {self.name!r}: kind {self.kind!r}, expected 'policy' or 'expert'")
+        if (self.bundle is None) != (self.kind == "expert"):
+            wanted = "no bundle" if self.kind == "expert" else "a bundle folder"
+            raise EvaluationError(
+                f"method {self.name!r} of kind {self.kind!r}: bundle {self.bundle}, expected {wanted}"
+            )
+
+
+def expert_method(name: str = EXPERT_ROW, merge: str = "replace") -> Method:
+    """The scripted expert as a row: the suite's planners (`bicpo_wbc.episodes.expert_factory`)
+    through the same executor, delay schedule and episodes as the policies, its chunks mapped
+    with the experts' own IK configuration (`bicpo_wbc.sim.experts.ik_config`) on the scene's
+    table, a request every EXPERT_HORIZON cycles."""
+    return Method(name, None, merge, kind="expert")
 
 
 @dataclass
 class MethodResult:
-    """Per-episode outcomes of one method under one delay setting; `policy_errors` holds what
-    each request that raised in the policy said (the executor skipped those requests)."""
+    """Per-episode outcomes of one method (of `kind`, `Method`) under one delay setting;
+    `policy_errors` holds what each request that raised in the policy said (the executor skipped
+    those requests)."""
 
     name: str
     delay: str
+    kind: Literal["policy", "expert"] = "policy"
     success: list[list[bool]] = field(default_factory=list)
     depth: list[int] = field(default_factory=list)
     jump: list[float] = field(default_factory=list)
@@ -215,7 +249,7 @@ def evaluate_settings(
     for setting in settings:
         if setting.method.merge not in MERGES:
             raise EvaluationError(f"unknown merge {setting.method.merge!r}; known: {sorted(MERGES)}")
-    for bundle in dict.fromkeys(setting.method.bundle for setting in settings):
+    for bundle in dict.fromkeys(setting.method.bundle for setting in settings if setting.method.kind == "policy"):
         load_bundle(bundle, robot=robot)
     seconds = POLICY_SECONDS[robot] if max_seconds is None else max_seconds
     jobs = [_EpisodeJob(setting, robot, seed, i, seconds) for setting in settings for i in range(episodes)]
@@ -234,7 +268,7 @@ def evaluate_settings(
             pool.shutdown(cancel_futures=True)
     results = []
     for j, setting in enumerate(settings):
-        result = MethodResult(setting.method.name, setting.delay)
+        result = MethodResult(setting.method.name, setting.delay, setting.method.kind)
         for episode in outcomes[j * episodes : (j + 1) * episodes]:
             result.success.append(list(episode.success))
             result.depth.append(episode.depth)
@@ -258,26 +292,57 @@ def _worker_context() -> multiprocessing.context.BaseContext:
     return context
 
 
+@dataclass(frozen=True)
+class _Bench:
+    """What a process needs to run a method's episodes: its scene, its chunk mapper, its merge,
+    the control cycles between requests, and its bundle (None for the scripted expert)."""
+
+    scene: Scene
+    mapper: ChunkMapper
+    merge: Merge
+    horizon: int
+    bundle: Bundle | None
+
+    def factory(self, seed: int, episode: int) -> SourceFactory:
+        """The source factory of episode `episode` of the set `seed`."""
+        if self.bundle is None:
+            return expert_factory()
+        bundle = self.bundle
+        return lambda scene, task, rng: bundle_source(bundle, scene, task.instruction, seed=seed * 100_003 + episode)
+
+
 @functools.lru_cache(maxsize=4)
-def _workbench(method: Method, robot: str, stamp: tuple[int, int]):
-    """(bundle, merge, scene, mapper) of a method, built once per process and bundle version
-    (`stamp`: the mtime in ns and size of its bundle.json)."""
+def _workbench(method: Method, robot: str, stamp: tuple[int, int]) -> _Bench:
+    """A method's bench, built once per process and bundle version (`stamp`: the mtime in ns and
+    size of its bundle.json; (0, 0) for the expert)."""
+    scene = make_scene(robot)
+    if method.kind == "expert":
+        mapper = ChunkIK(scene.robot, ik_config(robot), table=scene.table).mapper("task")
+        return _Bench(scene, mapper, MERGES[method.merge](), EXPERT_HORIZON, None)
     bundle = load_bundle(method.bundle, robot=robot)
     if method.sampling_steps is not None and bundle.kind == "bicpo":
         bundle.policy.config = dataclasses.replace(bundle.policy.config, sampling_steps=method.sampling_steps)
-    scene = make_scene(robot)
     mapper = ChunkIK(scene.robot, policy_ik_config(robot), table=scene.table).mapper(
         bundle.layout.action_space, accept_infeasible=True
     )
-    return bundle, MERGES[method.merge](), scene, mapper
+    return _Bench(scene, mapper, MERGES[method.merge](), bundle.layout.stride, bundle)
 
 
-def _run_job(job: _EpisodeJob) -> EpisodeResult:
+def _bench(job: _EpisodeJob) -> _Bench:
+    method = job.setting.method
+    if method.kind == "expert":
+        return _workbench(method, job.robot, (0, 0))
+    info = (method.bundle / "bundle.json").stat()
+    return _workbench(method, job.robot, (info.st_mtime_ns, info.st_size))
+
+
+def _run_job(job: _EpisodeJob, bench: _Bench | None = None, on_cycle=None) -> EpisodeResult:
     """One episode; its result is a function of `job` alone (module-level, so that worker
-    processes can run it)."""
+    processes can run it). `bench` (default: the job's, `_bench`) and `on_cycle` (called after
+    every control cycle, e.g. to render a frame) are for `render_episode`."""
     setting, seed, i = job.setting, job.seed, job.index
-    info = (setting.method.bundle / "bundle.json").stat()
-    bundle, merge, scene, mapper = _workbench(setting.method, job.robot, (info.st_mtime_ns, info.st_size))
+    bench = _bench(job) if bench is None else bench
+    scene = bench.scene
     rng = np.random.default_rng([seed, i])
     scene.reset(rng)
     chain = setting.chain_length
@@ -285,19 +350,16 @@ def _run_job(job: _EpisodeJob) -> EpisodeResult:
     return run_episode(
         scene,
         tasks,
-        _factory(bundle, seed, i),
-        mapper,
+        bench.factory(seed, i),
+        bench.mapper,
         delay_schedule(setting.delay, np.random.default_rng([seed, i, 1])),
-        bundle.layout.stride,
+        bench.horizon,
         job.max_seconds,
         rng,
-        merge=merge,
+        merge=bench.merge,
         wallclock=setting.delay == "wallclock",
+        on_cycle=on_cycle,
     )
-
-
-def _factory(bundle: Bundle, seed: int, episode: int):
-    return lambda scene, task, rng: bundle_source(bundle, scene, task.instruction, seed=seed * 100_003 + episode)
 
 
 def table(results: list[MethodResult], *, chains: bool = False) -> str:
@@ -348,6 +410,7 @@ def as_json(results: list[MethodResult]) -> list[dict]:
         rows.append(
             {
                 "method": r.name,
+                "kind": r.kind,
                 "delay": r.delay,
                 "episodes": n,
                 "success_rate": wins / max(n, 1),
@@ -360,12 +423,12 @@ def as_json(results: list[MethodResult]) -> list[dict]:
     return rows
 
 
-def _trace(axis, result: MethodResult, channel: int, cycles: int, style: str = "-") -> None:
-    """One method's command of `channel` over its first episode's first `cycles`, handoffs dotted."""
+def _trace(axis, result: MethodResult, channel: int, cycles: int, color, style: str) -> None:
+    """One method's command of `channel` over its first episode's first `cycles`, handoffs as dots."""
     commands = np.array(list(result.results[0].log.commands))[:cycles, channel]
-    line = axis.plot(commands, style, label=result.name, lw=1.2)[0]
+    axis.plot(commands, style, color=color, lw=1.4)
     marks = [h.cycle for h in result.results[0].log.handoffs if h.cycle < len(commands)]
-    axis.plot(marks, commands[marks], "o", ms=3, color=line.get_color())
+    axis.plot(marks, commands[marks], "o", ms=3.5, color=color)
 
 
 def plot_handoffs(
@@ -379,68 +442,147 @@ def plot_handoffs(
     """One PNG: handoff traces of one joint's command (first episode, handoffs marked) and the
     distribution of J_jump and J_trend per method. With `pairs` of (base, fine-tuned) method
     names, one trace panel per pair present in `results` (e.g. base vs DPO); otherwise one
-    panel with every method."""
+    panel with every method. Each method keeps one color and line style in every panel; the
+    method names are in one legend under the panels, wrapped, and every label reads
+    horizontally."""
+    import textwrap
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     by_name = {r.name: r for r in results if r.results}
     groups = [tuple(by_name[n] for n in pair) for pair in pairs if all(n in by_name for n in pair)]
     groups = groups or [tuple(by_name.values())]
-    fig, axes = plt.subplots(1, len(groups) + 1, figsize=(4.2 * len(groups) + 6, 3.8), squeeze=False)
-    for axis, group in zip(axes[0], groups):
-        for result, style in zip(group, ("-", "--", ":", "-.") * len(group)):
-            _trace(axis, result, channel, cycles, style)
-        axis.set_xlabel("control cycle")
-        axis.set_ylabel(f"command, channel {channel} (rad)")
-        axis.set_title("handoff traces (dots: handoffs)", fontsize=9)
-        axis.legend(fontsize=7)
-    costs = axes[0][-1]
-    data = [np.log10(np.maximum(r.jump, 1e-12)) for r in results] + [
-        np.log10(np.maximum(r.trend, 1e-12)) for r in results
-    ]
-    labels = [f"{r.name}\njump" for r in results] + [f"{r.name}\ntrend" for r in results]
-    costs.boxplot(data, tick_labels=labels)
-    costs.tick_params(axis="x", labelsize=5, rotation=75)
-    costs.set_ylabel("log10 cost per episode (rad²)")
-    costs.set_title("handoff costs")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    palette = plt.get_cmap("tab10" if len(results) <= 10 else "tab20").colors
+    styles = ("-", "--", "-.", ":")
+    look = {r.name: (palette[i % len(palette)], styles[i % len(styles)]) for i, r in enumerate(results)}
+    with plt.rc_context({"font.size": 10, "axes.titlesize": 11, "legend.fontsize": 9}):
+        fig, axes = plt.subplots(
+            1, len(groups) + 1, figsize=(4.6 * len(groups) + 5.4, 4.6 + 0.3 * math.ceil(len(results) / 2)),
+            squeeze=False, layout="constrained",
+        )  # fmt: skip
+        for axis, group in zip(axes[0], groups):
+            for result in group:
+                _trace(axis, result, channel, cycles, *look[result.name])
+            axis.set_xlabel("control cycle")
+            axis.set_ylabel(f"command, channel {channel} (rad)")
+            axis.set_title("first episode's command (dots: handoffs)")
+        costs = axes[0][-1]
+        n = len(results)
+        for g, (label, values) in enumerate((("J_jump", lambda r: r.jump), ("J_trend", lambda r: r.trend))):
+            positions = [g * (n + 1) + i for i in range(n)]
+            data = [np.maximum(values(r), 1e-12) for r in results]
+            boxes = costs.boxplot(data, positions=positions, widths=0.7, patch_artist=True, manage_ticks=False)
+            for box, r in zip(boxes["boxes"], results):
+                box.set(facecolor=look[r.name][0], alpha=0.75)
+            for median in boxes["medians"]:
+                median.set(color="black")
+        costs.set_xticks([(n - 1) / 2 + g * (n + 1) for g in range(2)], ["J_jump", "J_trend"])
+        costs.set_yscale("log")
+        costs.set_ylabel("mean cost per episode (rad²)")
+        costs.set_title(f"handoff costs, {len(results[0].jump) if results else 0} episodes per method")
+        handles = [Line2D([], [], color=color, ls=style, lw=2.5) for color, style in (look[r.name] for r in results)]
+        names = [textwrap.fill(r.name, 44) for r in results]
+        fig.legend(handles, names, loc="outside lower center", ncol=min(2, max(1, n)), frameon=False)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
     return path
 
 
-def render_episode(method: Method, robot: str, *, delay: str, seed: int, path: Path, every: int = 2) -> Path:
-    """A GIF of the method's first episode (the evaluation's episode 0), one frame every
-    `every` control cycles from the scene's first camera (needs MUJOCO_GL=egl without a display)."""
-    from PIL import Image
+@dataclass(frozen=True)
+class RenderedEpisode:
+    """A rendered episode: the GIF, the cycle after which each frame was taken, the frames that
+    show a handoff (bordered in `bicpo_wbc.sim.render.HANDOFF_COLOR`), and the episode itself."""
 
-    from bicpo_wbc.sim.render import SceneRenderer
+    path: Path
+    cycles: tuple[int, ...]
+    handoff_frames: tuple[int, ...]
+    result: EpisodeResult
 
-    bundle = load_bundle(method.bundle, robot=robot)
-    scene = make_scene(robot)
-    mapper = ChunkIK(scene.robot, policy_ik_config(robot), table=scene.table).mapper(
-        bundle.layout.action_space, accept_infeasible=True
-    )
-    rng = np.random.default_rng([seed, 0])
-    scene.reset(rng)
-    task = sample_task(scene, rng)
-    frames = []
-    with SceneRenderer(scene, cameras=scene.cameras[:1], width=160, height=120) as renderer:
 
-        def capture(cycle: int) -> None:
-            if cycle % every == 0:
-                frames.append(Image.fromarray(renderer.render(renderer.cameras[0])))
+def render_episode(
+    method: Method,
+    robot: str,
+    *,
+    delay: str,
+    seed: int,
+    path: Path,
+    every: int = 2,
+    size: tuple[int, int] = (480, 360),
+    max_seconds: float | None = None,
+) -> RenderedEpisode:
+    """A GIF of the method's episode 0 of the set `seed` (the evaluation's, number for number),
+    from the scene's first camera, one frame after every `every`-th control cycle and after the
+    last, shown in real time; the last frame stays 2 s.
 
-        run_episode(scene, task, _factory(bundle, seed, 0), mapper, delay_schedule(delay, np.random.default_rng([seed, 0, 1])),
-                    bundle.layout.stride, POLICY_SECONDS[robot], rng, merge=MERGES[method.merge](),
-                    on_cycle=capture)  # fmt: skip
-    path.parent.mkdir(parents=True, exist_ok=True)
-    duration_ms = int(1000 * every * scene.robot.spec.control_period)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=duration_ms, loop=0)
-    return path
+    Each frame is `size` (width, height) pixels of picture between a header (method,
+    instruction) and a footer (time; the latest handoff: its number, cycle, delay k, J_jump and
+    J_trend; on the last frame, whether the instruction succeeded). The frame that first shows
+    a new chunk in control (handoff cycle in (previous frame's cycle, this frame's cycle]) is
+    bordered in `bicpo_wbc.sim.render.HANDOFF_COLOR` and its footer drawn in it. Needs
+    MUJOCO_GL=egl without a display.
+
+    Raises:
+        EvaluationError: every < 1.
+        RenderError: no OpenGL context.
+    """
+    from bicpo_wbc.sim.render import Caption, SceneRenderer, caption_font, caption_frame, wrap_text, write_gif
+
+    if every < 1:
+        raise EvaluationError(f"every = {every}: expected at least 1")
+    seconds = POLICY_SECONDS[robot] if max_seconds is None else max_seconds
+    job = _EpisodeJob(Setting(method, delay), robot, seed, 0, seconds)
+    bench = _bench(job)
+    pictures, cycles = [], []
+    try:
+        with SceneRenderer(bench.scene, cameras=bench.scene.cameras[:1], width=size[0], height=size[1]) as renderer:
+
+            def capture(cycle: int) -> None:
+                if cycle % every == 0:
+                    pictures.append(renderer.render(renderer.cameras[0]))
+                    cycles.append(cycle)
+
+            result = _run_job(job, bench, on_cycle=capture)
+            if cycles[-1] != result.log.cycles - 1:
+                pictures.append(renderer.render(renderer.cameras[0]))
+                cycles.append(result.log.cycles - 1)
+    finally:
+        _workbench.cache_clear()
+    period = bench.scene.robot.spec.control_period
+    handoffs = list(result.log.handoffs)
+    task = result.tasks[0]
+    ok = result.success[0]
+    header = (method.name, f'"{task.instruction}"')
+    font = caption_font()
+    header_lines = len(wrap_text(header, font, size[0]))
+    delays = "k measured (wall clock)" if delay == "wallclock" else f"k from {{{delay}}}"
+    frames, marked, seen = [], [], 0
+    for j, cycle in enumerate(cycles):
+        previous = cycles[j - 1] if j else -1
+        new = [h for h in handoffs[seen:] if previous < h.cycle <= cycle]
+        seen += len(new)
+        clock = f"t = {(cycle + 1) * period:.2f} s, cycle {cycle}, {delays}"
+        if j == len(cycles) - 1:
+            clock = f"t = {(cycle + 1) * period:.2f} s: " + ("succeeded" if ok else f"not done within {seconds:g} s")
+        if seen:
+            h = handoffs[seen - 1]
+            which = f"HANDOFF {seen}: new chunk from" if new else f"last handoff ({seen}):"
+            lines = (f"{which} cycle {h.cycle}, k = {h.delay}",
+                     f"J_jump = {h.jump:.1e} rad², J_trend = {h.trend:.1e} rad²")  # fmt: skip
+        else:
+            lines = ("no handoff yet",)
+        if new:
+            marked.append(j)
+        caption = Caption(header, (clock, *lines), handoff=bool(new))
+        frames.append(caption_frame(pictures[j], caption, header_lines=header_lines, footer_lines=3, font=font))
+    frame_ms = int(round(1000 * every * period))
+    durations = [frame_ms] * (len(frames) - 1) + [2000]
+    write_gif(frames, path, durations)
+    return RenderedEpisode(path, tuple(cycles), tuple(marked), result)
 
 
 #: Table 1 rows: (name, bundle folder, merge). Rows whose bundle was not built are reported so.

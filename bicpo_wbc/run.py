@@ -6,7 +6,8 @@ loads the small trained policies that ship with the package (or, with --train, b
 the project's own commands), runs a set of fixed-seed episodes of the robot's task suite in the
 asynchronous executor with inference delay, and prints success rate, J_jump and J_trend of the
 chosen policy beside the same policy without its continuation stage and beside the naive
-flow-matching host. It writes the table (Markdown and JSON), a plot of handoff traces and cost
+flow-matching host, and last the scripted expert that made the demonstrations, on the same
+episodes and delays, as the upper bound. It writes the table (Markdown and JSON), a plot of handoff traces and cost
 distributions, and with --render a GIF of one episode, to --out. --workers N runs the episodes in
 N processes, with the same numbers as one.
 
@@ -98,7 +99,10 @@ def _parser() -> argparse.ArgumentParser:
         help="processes that run the episodes, torch on one thread each; the numbers do not depend on it "
         f"(default {default_workers()} now: 2 where a second core is free, else 1)",
     )  # fmt: skip
-    parser.add_argument("--render", action="store_true", help="also write a GIF of the first episode")
+    parser.add_argument(
+        "--render", action="store_true",
+        help="also write episode.gif: the chosen policy's first episode, 480x360, instruction and handoffs marked",
+    )  # fmt: skip
     parser.add_argument(
         "--train", action="store_true", help="build the policies from scratch (demonstrations, imitation, warm-up, DPO)"
     )
@@ -142,7 +146,8 @@ def _run(
     robot: str, policy: str, delay: str, episodes: int, seed: int, out: Path, render: bool, train: bool, workers: int
 ) -> int:  # fmt: skip
     from bicpo_wbc.evaluate import (
-        Method, Setting, as_json, evaluate_settings, plot_handoffs, render_episode, single_threaded, table,
+        Method, Setting, as_json, evaluate_settings, expert_method, plot_handoffs, render_episode, single_threaded,
+        table,
     )  # fmt: skip
 
     single_threaded()
@@ -158,7 +163,7 @@ def _run(
     if policy == "bicpo" and not (bundles / "bicpo" / "bundle.json").is_file():
         # DPO found no preference pairs for this robot (its report says why): say so in the row
         rows[0] = ("BICPO-VLA (no DPO: no valid preference pairs, see bicpo-dpo.json)", "bicpo-warmup")
-    methods = [Method(name, bundles / folder) for name, folder in rows]
+    methods = [Method(name, bundles / folder) for name, folder in rows] + [expert_method()]
     settings = [Setting(method, delay) for method in methods]
     results = evaluate_settings(settings, robot, episodes=episodes, seed=seed, workers=workers)
     markdown = table(results)

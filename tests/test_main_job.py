@@ -133,7 +133,12 @@ def test_a_methods_sampling_steps_replace_the_bicpo_bundles_own(monkeypatch, fol
 
 
 def test_the_main_job_runs_on_the_shipped_panda_policies(tmp_path, capsys):
+    import json
+
     import torch
+    from PIL import Image
+
+    from bicpo_wbc.evaluate import EXPERT_ROW
 
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
@@ -143,6 +148,99 @@ def test_the_main_job_runs_on_the_shipped_panda_policies(tmp_path, capsys):
     finally:
         torch.set_num_threads(threads)
     out = capsys.readouterr().out
-    for row in ("BICPO-VLA", "BICPO-VLA without continuation stage", "flow matching, naive async"):
+    rows = [line.split(" | ")[0].lstrip("| ") for line in out.splitlines() if line.startswith("| ")][1:]
+    assert rows == ["BICPO-VLA", "BICPO-VLA without continuation stage", "flow matching, naive async", EXPERT_ROW]
+    for row in rows:
         assert f"| {row} | 3,4,5 | 1 |" in out
+    assert f"| {EXPERT_ROW} | 3,4,5 | 1 | 100% " in out  # the upper bound solves the episode
     assert {p.name for p in tmp_path.iterdir()} >= {"results.md", "results.json", "handoffs.png"}
+    entries = json.loads((tmp_path / "results.json").read_text())
+    assert [e["kind"] for e in entries] == ["policy", "policy", "policy", "expert"]
+    assert entries[-1]["method"] == EXPERT_ROW and entries[-1]["success_rate"] == 1.0
+    assert entries[-1]["j_jump"][0] > 0 and entries[-1]["j_trend"][0] > 0
+    with Image.open(tmp_path / "handoffs.png") as plot:
+        assert plot.size[0] >= 1000 and plot.size[1] >= 500
+
+
+def test_a_method_is_a_policy_with_a_bundle_or_the_expert_without_one(tmp_path):
+    from bicpo_wbc.evaluate import EXPERT_ROW, EvaluationError, Method, expert_method
+
+    assert expert_method() == Method(EXPERT_ROW, None, kind="expert")
+    with pytest.raises(EvaluationError, match="kind 'policy': bundle None, expected a bundle folder"):
+        Method("m", None)
+    with pytest.raises(EvaluationError, match="kind 'expert': bundle .*, expected no bundle"):
+        Method("m", tmp_path, kind="expert")
+    with pytest.raises(EvaluationError, match="kind 'oracle', expected 'policy' or 'expert'"):
+        Method("m", tmp_path, kind="oracle")
+
+
+def _ring(frame, top: int, width: int, height: int, border: int):
+    """The pixels (m, 3) of the picture's outer ring, `border` wide, in an RGB frame array."""
+    picture = frame[top : top + height, :width].astype(int)
+    inner = np.ones((height, width), dtype=bool)
+    inner[:border, :] = inner[-border:, :] = inner[:, :border] = inner[:, -border:] = False
+    return picture[~inner]
+
+
+def test_the_rendered_episode_is_the_evaluations_with_instruction_and_handoffs_marked(tmp_path):
+    from PIL import Image
+
+    from bicpo_wbc.evaluate import Setting, evaluate_settings, expert_method, render_episode
+    from bicpo_wbc.sim.render import BORDER, HANDOFF_COLOR
+
+    method, seconds = expert_method(), 2.5
+    rendered = render_episode(method, "panda", delay="3,4,5", seed=0, path=tmp_path / "e.gif", max_seconds=seconds)
+    evaluated = evaluate_settings([Setting(method, "3,4,5")], "panda", episodes=1, progress=False, max_seconds=seconds)
+    handoffs = [(h.cycle, h.delay, h.jump, h.trend) for h in rendered.result.log.handoffs]
+    assert handoffs == [(h.cycle, h.delay, h.jump, h.trend) for h in evaluated[0].results[0].log.handoffs]
+    cycles = rendered.cycles
+    assert cycles[:3] == (0, 2, 4) and cycles[-1] == rendered.result.log.cycles - 1
+    expected = [j for j, c in enumerate(cycles) if any((cycles[j - 1] if j else -1) < h[0] <= c for h in handoffs)]
+    assert rendered.handoff_frames == tuple(expected) and len(expected) == len(handoffs) >= 3
+    with Image.open(rendered.path) as gif:
+        assert gif.n_frames == len(cycles) > 1
+        width, height = gif.size
+        assert width >= 480 and height >= 360 + 2 * 20
+        frames = []
+        for j in range(gif.n_frames):
+            gif.seek(j)
+            frames.append(np.asarray(gif.convert("RGB")))
+    marker = np.array(HANDOFF_COLOR)
+    # the picture (480x360) lies below the header band: find its top as the first row of the
+    # ring that is all marker color on a handoff frame
+    first = frames[expected[0]]
+    rows = np.flatnonzero((np.abs(first[:, :, :].astype(int) - marker).max(axis=2) <= 8).all(axis=1))
+    top = int(rows[0])
+    for j, frame in enumerate(frames):
+        close = (np.abs(_ring(frame, top, 480, 360, BORDER) - marker).max(axis=1) <= 8).mean()
+        assert close == 1.0 if j in expected else close < 0.01, (j, close)
+        anywhere = (np.abs(frame.astype(int) - marker).max(axis=2) <= 8).sum()
+        assert (anywhere > 0) == (j in expected), j
+    # one header (method and instruction) on every frame, up to each frame's palette, with text in it
+    assert all(np.abs(frame[:top].astype(int) - frames[0][:top]).max() <= 8 for frame in frames)
+    assert len(np.unique(frames[0][:top].reshape(-1, 3), axis=0)) > 2
+
+
+def test_a_caption_writes_its_lines_in_their_bands_and_borders_a_handoff():
+    from bicpo_wbc.sim.render import BORDER, HANDOFF_COLOR, Caption, caption_font, caption_frame
+
+    picture = np.full((360, 480, 3), 90, dtype=np.uint8)
+    font = caption_font()
+
+    def frame(header, footer, handoff=False):
+        caption = Caption(header, footer, handoff)
+        return np.asarray(caption_frame(picture, caption, header_lines=2, footer_lines=3, font=font)).astype(int)
+
+    base = frame(("BICPO-VLA", '"lift the red block"'), ("t = 1.00 s", "handoff 1"))
+    top = int(np.flatnonzero((base == 90).all(axis=(1, 2)))[0])  # the picture's first row
+    assert base.shape[1] == 480 and base.shape[0] > 360
+    assert (base[top : top + 360] == 90).all()
+    other = frame(("BICPO-VLA", '"lift the blue block"'), ("t = 1.00 s", "handoff 1"))
+    changed = np.flatnonzero((other != base).any(axis=(1, 2)))
+    assert changed.size and changed.max() < top  # the instruction's text, in the header only
+    later = frame(("BICPO-VLA", '"lift the red block"'), ("t = 1.05 s", "handoff 1"))
+    assert np.flatnonzero((later != base).any(axis=(1, 2))).min() >= top + 360
+    marked = frame(("BICPO-VLA", '"lift the red block"'), ("t = 1.00 s", "handoff 1"), handoff=True)
+    ring = _ring(marked, top, 480, 360, BORDER)
+    assert (ring == HANDOFF_COLOR).all() and (marked[top + BORDER : top + 360 - BORDER, BORDER:-BORDER] == 90).all()
+    assert not (base == HANDOFF_COLOR).all(axis=2).any() and (marked[top + 360 :] == HANDOFF_COLOR).all(axis=2).any()

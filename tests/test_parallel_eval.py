@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bicpo_wbc.evaluate import EvaluationError, Method, Setting, evaluate_method, evaluate_settings, main
+from bicpo_wbc.evaluate import EvaluationError, Method, Setting, evaluate_method, evaluate_settings, expert_method, main
 from bicpo_wbc.run import shipped_bundles
 
 
@@ -46,6 +46,7 @@ def test_two_workers_give_every_number_of_one():
         Setting(Method("BICPO-VLA", bundles / "bicpo"), "3,4,5"),
         Setting(Method("flow matching, blend", bundles / "flow-matching", "blend"), "4"),
         Setting(Method("BICPO-VLA, one step", bundles / "bicpo", sampling_steps=1), "random", chain_length=2),
+        Setting(expert_method(), "3,4,5"),
     ]
     kwargs = dict(episodes=3, seed=3, progress=False, max_seconds=1.5)
     one = evaluate_settings(settings, "panda", workers=1, **kwargs)
@@ -54,7 +55,8 @@ def test_two_workers_give_every_number_of_one():
     # the episodes differ from each other, so a result out of episode order would not pass
     jumps = [episode.jump for result in one for episode in result.results]
     assert len(set(jumps)) == len(jumps)
-    assert [len(r.results) for r in two] == [3, 3, 3]
+    assert [len(r.results) for r in two] == [3, 3, 3, 3]
+    assert [r.kind for r in two] == ["policy", "policy", "policy", "expert"]
 
 
 def test_workers_below_one_are_refused(capsys):
