@@ -9,9 +9,9 @@ themselves: within each phase, p(t) = p0 + v0 t + a0 t^2 / 2 + j t^3 / 6, whose 
 phase's ends or where v(t) = v0 + a0 t + j t^2 / 2 = 0.
 
 Copying the profiles out of Ruckig costs more than that arithmetic, so a caller first bounds the
-range with `position_range_bound`, from a few states of the trajectory that `Trajectory.at_time`
-gives for all degrees of freedom at once, and computes the exact range only for the degrees of
-freedom whose bound reaches a limit.
+range with `position_range_bound` (`piece_range_bound` in the layout of the rollout's hot path),
+from a few states of the trajectory that `Trajectory.at_time` gives for all degrees of freedom at
+once, and computes the exact range only for the degrees of freedom whose bound reaches a limit.
 
 Why the bound holds. Every phase of a Ruckig position trajectory keeps |a| <= max(a_max, |a0|),
 a0 its initial acceleration: the braking pre-phase ramps an initial acceleration beyond a_max down
