@@ -17,8 +17,9 @@ dataset format). Each measurement runs in its own process (`PYTHONPATH` the tree
 and new alternating, on the pipeline's BICPO-VLA settings (`ModelSize()`, proprio
 "position_pose", history dropout 0.3, batch 64, lr 1e-3):
 
-- throughput: samples/s of `Trainer.fit` (batch assembly, forward, backward, AdamW) over
-  `--steps` steps after 3 untimed ones, `--rounds` rounds each; the ratio of the medians.
+- throughput: samples per second (of wall time and of the process's CPU time) of `Trainer.fit`
+  (batch assembly, forward, backward, AdamW) over `--steps` steps after 3 untimed ones,
+  `--rounds` rounds each; the ratio of the medians.
 - curve: the logged training losses (means over 50 steps) of `--steps` steps from one seed, old
   against new, and new against new from another seed (the size of noise).
 - memory: peak RSS of `bicpo_wbc.train.imitation.train` (load, normalizer, pairs, split,
@@ -174,9 +175,11 @@ def _worker(task: dict) -> dict:
         import copy
 
         Trainer(copy.deepcopy(policy), sampler, None, config(3)).fit()
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         Trainer(policy, sampler, None, config(task["steps"], log_every=task["steps"])).fit()
-        return {"samples_per_s": 64 * task["steps"] / (time.perf_counter() - start), "pairs": count}
+        samples = 64 * task["steps"]
+        return {"samples_per_s": samples / (time.perf_counter() - start),
+                "samples_per_cpu_s": samples / (time.process_time() - cpu), "pairs": count}  # fmt: skip
     history = Trainer(policy, sampler, val.batches(64), config(task["steps"], log_every=50,
                       val_every=task["steps"])).fit()  # fmt: skip
     return {
@@ -194,21 +197,25 @@ def _trees(against: str, scratch: Path) -> dict[str, Path]:
 
 
 def throughput(data: Path, against: str, steps: int, rounds: int) -> dict[str, list[float]]:
-    """Samples/s of old and new, alternating, `rounds` each; prints and returns them."""
-    rates: dict[str, list[float]] = {"old": [], "new": []}
+    """Samples per second of wall time and of the process's CPU time (less moved by other
+    jobs on a shared machine), old and new alternating, `rounds` each; prints and returns them."""
+    rates: dict[str, dict[str, list[float]]] = {k: {"old": [], "new": []} for k in ("wall", "cpu")}
     with tempfile.TemporaryDirectory() as scratch:
         trees = _trees(against, Path(scratch))
         for _ in range(rounds):
             for name, tree in trees.items():
                 result = run_worker(tree, {"kind": "throughput", "data": str(data), "seed": 0, "steps": steps})
-                rates[name].append(result["samples_per_s"])
-    old, new = np.median(rates["old"]), np.median(rates["new"])
+                rates["wall"][name].append(result["samples_per_s"])
+                rates["cpu"][name].append(result["samples_per_cpu_s"])
     print(f"training throughput, batch 64, {steps} steps x {rounds} rounds, {result['pairs']} pairs "
           f"(old = training code of {against}):")  # fmt: skip
-    for name in rates:
-        print(f"  {name}: " + ", ".join(f"{r:.0f}" for r in rates[name]) + f" samples/s (median {np.median(rates[name]):.0f})")
-    print(f"  new / old: {new / old:.2f}x (per round: " +
-          ", ".join(f"{n / o:.2f}x" for o, n in zip(rates["old"], rates["new"])) + ")")  # fmt: skip
+    for clock, per_tree in rates.items():
+        for name, values in per_tree.items():
+            listed = ", ".join(f"{r:.0f}" for r in values)
+            print(f"  {name}, samples per {clock} s: {listed} (median {np.median(values):.0f})")
+        old, new = per_tree["old"], per_tree["new"]
+        rounds_text = ", ".join(f"{n / o:.2f}x" for o, n in zip(old, new))
+        print(f"  new / old ({clock}): {np.median(new) / np.median(old):.2f}x (per round: {rounds_text})")
     return rates
 
 
