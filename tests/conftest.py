@@ -1,9 +1,17 @@
-"""Shared fixtures: robots are built once per test session (building one takes ~0.1 s)."""
+"""Shared fixtures: robots are built once per test session (building one takes ~0.1 s).
 
-import pytest
-import torch
+MuJoCo picks its OpenGL backend when it is first imported: offscreen EGL here, set before any
+test module imports it, so that tests rendering in this process find a context (no display).
+"""
 
-import robots
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+import robots  # noqa: E402
 
 
 @pytest.fixture(scope="session", params=["panda", "aloha"])
