@@ -33,9 +33,8 @@ from bicpo_wbc.evaluate import POLICY_SECONDS, delay_schedule
 from bicpo_wbc.executor import ChunkRequest, FixedDelay
 from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
 from bicpo_wbc.sim import make_scene, sample_task
-from bicpo_wbc.sim.experts import ik_config
 from bicpo_wbc.train.bundle import Bundle, load_bundle
-from controllers.ik import ChunkIK, task_space_layout
+from controllers.ik import ChunkIK, IKConfig, task_space_layout
 
 COLORS = ("red", "green", "blue")
 
@@ -112,7 +111,7 @@ def diagnose(bundle: Bundle, robot: str, *, episodes: int, seed: int = 0) -> Dia
     arms = task_space_layout(scene.robot.spec).arms
     positions = np.concatenate([np.arange(arm.offset, arm.offset + 3) for arm in arms])
     rows: dict = {"shadow": [], "shift": []}
-    expert_mapper = ChunkIK(scene.robot, ik_config(robot), table=scene.table).mapper("task")
+    expert_mapper = ChunkIK(scene.robot, IKConfig.for_robot(scene.robot.spec), table=scene.table).mapper("task")
     for i in range(episodes):
         rng = np.random.default_rng([seed, i])
         scene.reset(rng)

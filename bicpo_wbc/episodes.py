@@ -54,8 +54,8 @@ from bicpo_wbc.sim import (
     observe,
     sample_task,
 )
-from bicpo_wbc.sim.experts import ExpertConfig, ik_config, make_expert
-from controllers.ik import ChunkIK, task_space_chunk
+from bicpo_wbc.sim.experts import ExpertConfig, make_expert
+from controllers.ik import ChunkIK, IKConfig, task_space_chunk
 from controllers.timing import ServoState
 
 #: A source factory: (scene, task, rng) -> the chunk source that carries out the task.
@@ -263,7 +263,7 @@ def sample_task_of_kind(scene: Scene, rng: np.random.Generator, kind: str) -> Ta
 def _workbench(suite: str) -> tuple[Scene, ChunkMapper]:
     """A scene and the experts' IK mapper per suite, built once per process."""
     scene = make_scene(suite)
-    return scene, ChunkIK(scene.robot, ik_config(suite), table=scene.table).mapper("task")
+    return scene, ChunkIK(scene.robot, IKConfig.for_robot(scene.robot.spec), table=scene.table).mapper("task")
 
 
 #: Simulated time an expert gets per instruction, s.

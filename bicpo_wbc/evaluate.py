@@ -46,9 +46,8 @@ from bicpo_wbc.executor import ChunkMapper, DelaySchedule, FixedDelay, RandomDel
 from bicpo_wbc.merging import MERGES, Merge
 from bicpo_wbc.policy_source import bundle_source, policy_ik_config
 from bicpo_wbc.sim import Scene, make_scene, sample_chain, sample_task
-from bicpo_wbc.sim.experts import ik_config
 from bicpo_wbc.train.bundle import Bundle, load_bundle
-from controllers.ik import ChunkIK
+from controllers.ik import ChunkIK, IKConfig
 
 #: Simulated time a policy gets per instruction, s.
 POLICY_SECONDS = {"panda": 20.0, "aloha": 25.0}
@@ -93,7 +92,7 @@ class Method:
 def expert_method(name: str = EXPERT_ROW, merge: str = "replace") -> Method:
     """The scripted expert as a row: the suite's planners (`bicpo_wbc.episodes.expert_factory`)
     through the same executor, delay schedule and episodes as the policies, its chunks mapped
-    with the experts' own IK configuration (`bicpo_wbc.sim.experts.ik_config`) on the scene's
+    with the experts' own IK configuration (`IKConfig.for_robot`) on the scene's
     table, a request every EXPERT_HORIZON cycles."""
     return Method(name, None, merge, kind="expert")
 
@@ -317,7 +316,7 @@ def _workbench(method: Method, robot: str, stamp: tuple[int, int]) -> _Bench:
     size of its bundle.json; (0, 0) for the expert)."""
     scene = make_scene(robot)
     if method.kind == "expert":
-        mapper = ChunkIK(scene.robot, ik_config(robot), table=scene.table).mapper("task")
+        mapper = ChunkIK(scene.robot, IKConfig.for_robot(scene.robot.spec), table=scene.table).mapper("task")
         return _Bench(scene, mapper, MERGES[method.merge](), EXPERT_HORIZON, None)
     bundle = load_bundle(method.bundle, robot=robot)
     if method.sampling_steps is not None and bundle.kind == "bicpo":

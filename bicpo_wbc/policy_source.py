@@ -8,12 +8,12 @@ returns it de-normalized in the layout's action space (numpy float64, (H, d_a)).
 
 from __future__ import annotations
 
-import dataclasses
 from collections import deque
 
 import numpy as np
 import torch
 
+import robots
 from bicpo_wbc.executor import ChunkRequest
 from bicpo_wbc.sim.observations import observe
 from bicpo_wbc.sim.scenes import Scene
@@ -31,11 +31,10 @@ POLICY_ORIENTATION_TOLERANCE = 0.2
 
 
 def policy_ik_config(suite: str) -> IKConfig:
-    """The IK configuration that maps a learned policy's chunks in `suite`."""
-    from bicpo_wbc.sim.experts import ik_config
-
-    return dataclasses.replace(
-        ik_config(suite),
+    """The IK configuration that maps a learned policy's chunks in `suite`: the robot's own
+    (`IKConfig.for_robot`) with the policy tracking tolerances."""
+    return IKConfig.for_robot(
+        robots.robot_spec(suite),
         position_tolerance=POLICY_POSITION_TOLERANCE,
         orientation_tolerance=POLICY_ORIENTATION_TOLERANCE,
     )

@@ -42,6 +42,7 @@ takes the box as simple bounds); osqp through qpsolvers.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable, Literal
@@ -320,6 +321,21 @@ class IKConfig:
                 f"detection_distance {self.detection_distance} must exceed min_distance + collision_margin "
                 f"({self.min_distance + self.collision_margin})"
             )
+
+
+    @classmethod
+    def for_robot(cls, spec: RobotSpec, **overrides) -> "IKConfig":
+        """The robot's own configuration: the defaults, then its robot.toml's `[ik]` fields, then
+        `overrides`.
+
+        Raises:
+            IKConfigError: an `[ik]` entry or override that is no IKConfig field, or a bad value.
+        """
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(spec.ik) - fields) + sorted(set(overrides) - fields)
+        if unknown:
+            raise IKConfigError(f"{spec.source}: [ik] or override names no IKConfig field: {unknown}")
+        return cls(**{**spec.ik, **overrides})
 
 
 @dataclass(frozen=True)

@@ -7,13 +7,14 @@ finger mirrors the first). Limits, channel scales and the home configuration are
 The same file describes the robot's work cell and what must never touch: the table it works at
 (`[table]`, a box; the simulated scene and the IK's collision model are both built from it) and
 the checked collision pairs (`[[collision]]`, groups of geoms or bodies, the table named by
-`TABLE_GEOM`), so adding a robot edits no controller code.
+`TABLE_GEOM`), and the robot's own settings of the IK (`[ik]`, fields of `controllers.ik.IKConfig`),
+so adding a robot edits no controller code.
 """
 
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +83,9 @@ class TableSpec:
         center = np.asarray(self.center, dtype=np.float64)
         half = np.asarray(self.half_sizes, dtype=np.float64)
         if center.shape != (3,) or half.shape != (3,):
-            raise RobotSpecError(f"table center {self.center} and half_sizes {self.half_sizes} must have 3 entries each")
+            raise RobotSpecError(
+                f"table center {self.center} and half_sizes {self.half_sizes} must have 3 entries each"
+            )
         if not (np.isfinite(center).all() and np.isfinite(half).all() and (half > 0).all()):
             raise RobotSpecError(
                 f"table needs a finite center and finite half sizes > 0, got {self.center}, {self.half_sizes}"
@@ -130,6 +133,7 @@ class RobotSpec:
     source: Path
     table: TableSpec | None = None
     collision_groups: tuple[CollisionGroup, ...] = ()
+    ik: dict = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -226,7 +230,9 @@ class RobotSpec:
                 table = TableSpec(center=tuple(table["center"]), half_sizes=tuple(table["half_sizes"]))
             collision_groups = tuple(
                 CollisionGroup(
-                    name=str(g["name"]), first=tuple(str(x) for x in g["first"]), second=tuple(str(x) for x in g["second"])
+                    name=str(g["name"]),
+                    first=tuple(str(x) for x in g["first"]),
+                    second=tuple(str(x) for x in g["second"]),
                 )
                 for g in raw.get("collision", ())
             )
@@ -240,6 +246,7 @@ class RobotSpec:
                 source=path,
                 table=table,
                 collision_groups=collision_groups,
+                ik=dict(raw.get("ik", {})),
             )
         except RobotSpecError as exc:
             raise RobotSpecError(f"{path}: {exc}") from exc
@@ -283,6 +290,8 @@ class RobotSpec:
             if not group.first or not group.second:
                 raise RobotSpecError(f"{where}: collision group {group.name!r} has an empty side")
             if TABLE_GEOM in group.first + group.second and self.table is None:
-                raise RobotSpecError(f"{where}: collision group {group.name!r} names the table, but there is no [table]")
+                raise RobotSpecError(
+                    f"{where}: collision group {group.name!r} names the table, but there is no [table]"
+                )
         if self.model.get("format") not in ("urdf", "mjcf"):
             raise RobotSpecError(f"{where}: [model] format must be 'urdf' or 'mjcf', got {self.model.get('format')!r}")

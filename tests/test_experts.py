@@ -15,8 +15,8 @@ from bicpo_wbc.episodes import (
 )
 from bicpo_wbc.executor import FixedDelay
 from bicpo_wbc.rollout import HandoffRollout
-from bicpo_wbc.sim.experts import ExpertConfig, ExpertError, ik_config, make_expert
-from controllers.ik import ChunkIK, task_space_chunk
+from bicpo_wbc.sim.experts import ExpertConfig, ExpertError, make_expert
+from controllers.ik import ChunkIK, IKConfig, task_space_chunk
 from controllers.timing import ServoState
 
 
@@ -27,7 +27,7 @@ def panda_scene(panda):
 
 @pytest.fixture(scope="module")
 def panda_mapper(panda):
-    return ChunkIK(panda, ik_config("panda")).mapper("task")
+    return ChunkIK(panda, IKConfig.for_robot(panda.spec)).mapper("task")
 
 
 @pytest.mark.parametrize("kind", ["pick_up", "place_on_pad", "push"])

@@ -1,6 +1,8 @@
 """The IK layer: action layout, 6D rotations, tracking of reachable chunks, joint mode, reports,
 typed errors, and the fallbacks when the QP misbehaves."""
 
+import dataclasses
+
 import mink
 import numpy as np
 import pytest
@@ -289,3 +291,14 @@ def test_the_ik_model_has_the_table(iks):
     np.testing.assert_allclose(ik.model.geom_pos[table.id], (0.0, 0.0, -0.1009))
     assert ik.table.top == pytest.approx(-0.0009)
     assert robots.load_robot("aloha").mj_model.ngeom == ik.model.ngeom - 1
+
+
+def test_a_robots_own_ik_config_comes_from_its_spec(panda, aloha):
+    assert IKConfig.for_robot(panda.spec) == IKConfig()
+    config = IKConfig.for_robot(aloha.spec, position_tolerance=0.02)
+    assert (config.min_distance, config.collision_margin, config.damping) == (0.0005, 0.0015, 1e-2)
+    assert config.position_tolerance == 0.02 and config.orientation_tolerance == IKConfig().orientation_tolerance
+    with pytest.raises(IKConfigError, match=r"names no IKConfig field: \['min_distanse'\]"):
+        IKConfig.for_robot(dataclasses.replace(panda.spec, ik={"min_distanse": 0.01}))
+    with pytest.raises(IKConfigError, match="min_distance must be finite"):
+        IKConfig.for_robot(dataclasses.replace(panda.spec, ik={"min_distance": -1.0}))

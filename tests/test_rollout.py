@@ -129,7 +129,10 @@ def test_a_request_state_outside_the_limits_is_rejected_with_its_excess(panda, f
     outside = panda.spec.home.copy()
     outside[0] = panda.spec.position_max[0] + 3e-7  # 2.8973003: "2.8973" at 6 digits
     broken = dataclasses.replace(state, **{field: outside})
-    message = rf"request state: state\.{field} outside the position limits: joint1=2\.8973003 not in \[-2\.8973, 2\.8973\] \(3\.0e-07 above\)"
+    message = (
+        rf"request state: state\.{field} outside the position limits: "
+        r"joint1=2\.8973003 not in \[-2\.8973, 2\.8973\] \(3\.0e-07 above\)"
+    )
     with pytest.raises(RolloutError, match=message):
         rollout.roll(broken, np.tile(panda.spec.home, (2, 1)))
     within_slack = panda.spec.home.copy()
@@ -154,5 +157,6 @@ def test_target_limit_errors_show_the_excess(panda):
 
     target = panda.spec.home.copy()
     target[3] = panda.spec.position_min[3] - 1.5e-7
-    with pytest.raises(InvalidTargetError, match=r"joint4=-3\.07180015 not in \[-3\.0718, -0\.0698\] \(1\.5e-07 below\)"):
+    message = r"joint4=-3\.07180015 not in \[-3\.0718, -0\.0698\] \(1\.5e-07 below\)"
+    with pytest.raises(InvalidTargetError, match=message):
         JointTiming(panda.spec).check_target(target)

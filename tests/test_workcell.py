@@ -15,7 +15,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bicpo_wbc.sim.experts import ik_config
 from bicpo_wbc.sim.ik_audit import (
     CHUNK_KINDS,
     PENETRATION_TOLERANCE,
@@ -26,7 +25,8 @@ from bicpo_wbc.sim.ik_audit import (
     scene_penetration,
 )
 from bicpo_wbc.sim.scenes import AlohaTabletopConfig, PandaTabletopConfig, aloha_tabletop, make_scene, panda_tabletop
-from controllers.ik import ChunkIK
+from controllers.ik import ChunkIK, IKConfig
+from robots.model import Robot
 from robots.spec import TABLE_GEOM, TableSpec
 
 #: Pairs the scene's physics collides that the IK does not check, and why (robot.toml says so).
@@ -44,7 +44,7 @@ def cells():
     out = {}
     for name in ("panda", "aloha"):
         scene = make_scene(name)
-        out[name] = (scene, ChunkIK(scene.robot, ik_config(name), table=scene.table))
+        out[name] = (scene, ChunkIK(scene.robot, IKConfig.for_robot(scene.robot.spec), table=scene.table))
     return out
 
 
@@ -93,17 +93,18 @@ def test_a_scene_that_moves_its_table_moves_the_iks(name):
     table but inside the moved one is seen by the IK on the moved table only."""
     default = make_scene(name).table
     lift = {"panda": 0.45, "aloha": 0.25}[name]  # the top then cuts through the arm at home
-    moved = TableSpec(center=(default.center[0], default.center[1], default.center[2] + lift), half_sizes=default.half_sizes)
+    x, y, z = default.center
+    moved = TableSpec(center=(x, y, z + lift), half_sizes=default.half_sizes)
     if name == "panda":
         scene = panda_tabletop(PandaTabletopConfig(table=moved))
     else:
         scene = aloha_tabletop(AlohaTabletopConfig(table=moved))
     assert scene.table == moved and scene.table_height == pytest.approx(default.top + lift)
     np.testing.assert_allclose(scene.model.geom_pos[scene.model.geom(TABLE_GEOM).id], moved.center)
-    ik = ChunkIK(scene.robot, ik_config(name), table=scene.table)
+    ik = ChunkIK(scene.robot, IKConfig.for_robot(scene.robot.spec), table=scene.table)
     home = scene.robot.spec.home
     assert ik.collision_distance(home) < 0
-    assert ChunkIK(scene.robot, ik_config(name)).collision_distance(home) > 0.01
+    assert ChunkIK(scene.robot, IKConfig.for_robot(scene.robot.spec)).collision_distance(home) > 0.01
     assert scene_penetration(scene, home)[0] > 0
 
 
@@ -125,7 +126,8 @@ def _scene_collided_pairs(scene) -> set[tuple[tuple, tuple]]:
         for g2 in geoms[i + 1 :]:
             b1, b2 = model.geom_bodyid[g1], model.geom_bodyid[g2]
             w1, w2 = weld[b1], weld[b2]
-            if not (model.geom_contype[g1] & model.geom_conaffinity[g2] or model.geom_contype[g2] & model.geom_conaffinity[g1]):
+            contype, conaffinity = model.geom_contype, model.geom_conaffinity
+            if not (contype[g1] & conaffinity[g2] or contype[g2] & conaffinity[g1]):
                 continue
             if w1 == w2 or w1 == weld[model.body_parentid[w2]] or w2 == weld[model.body_parentid[w1]]:
                 continue
@@ -165,10 +167,10 @@ def test_the_audit_sees_penetration_without_self_collision_pairs(cells):
     itself, which the scene's contacts report."""
     scene, _ = cells["panda"]
     spec = scene.robot.spec
-    table_only = dataclasses.replace(spec, collision_groups=tuple(g for g in spec.collision_groups if "self" not in g.name))
-    from robots.model import Robot
+    groups = tuple(g for g in spec.collision_groups if "self" not in g.name)
+    table_only = dataclasses.replace(spec, collision_groups=groups)
 
-    ik = ChunkIK(Robot(table_only), ik_config("panda"), table=scene.table)
+    ik = ChunkIK(Robot(table_only), IKConfig.for_robot(table_only), table=scene.table)
     rng = np.random.default_rng(0)
     counts = AuditCounts()
     for _ in range(40):

@@ -9,7 +9,7 @@ handoff, the end-effector pose of the last outgoing command u_{r+k-1}
 r + k, which lags the command stream by up to a few mrad while a joint moves at 1 rad/s), is what
 the new chunk continues: starting from the setpoint, a_0 would step back by that lag, a velocity
 dip that the servo's acceleration limits turn into a growing lag. Map the chunks with
-`ChunkIK(robot, ik_config(suite)).mapper("task")`, seeded at q_{r+k}.
+`ChunkIK(robot, IKConfig.for_robot(robot.spec)).mapper("task")`, seeded at q_{r+k}.
 
 Plans. A plan is a list of stages (approach, grasp, lift, transport, place, release, retreat;
 pushes: approach behind the block with closed fingers at block height, push, back off, retreat).
@@ -45,8 +45,9 @@ fingers), chosen closest to the arm's natural yaw. Panda grasps put the TCP 1 cm
 block's center (the fingertips then clear the table by 2 cm; the IK keeps 1.5 cm). ALOHA's finger
 capsules (13.7 mm radius) touch an object's side only 14 mm above their lowest point, so its
 grasps need the fingers within a few mm of the table, and at a handover the two grippers' capsules
-come within 2 mm of each other: the ALOHA experts' IK config (`ik_config`) keeps 0.5 mm (2 mm in
-the QP) instead of 10 mm (15 mm), with more damping at the straight-wrist singularity.
+come within 2 mm of each other: ALOHA's own IK config (its robot.toml's `[ik]`, read by
+`IKConfig.for_robot`) keeps 0.5 mm (2 mm in the QP) instead of 10 mm (15 mm), with more damping
+at the straight-wrist singularity.
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ from bicpo_wbc.sim.errors import SimError
 from bicpo_wbc.sim.predicates import LIFT_HEIGHT, PUSH_DISTANCE, height
 from bicpo_wbc.sim.scenes import Scene
 from bicpo_wbc.sim.tasks import Task
-from controllers.ik import IKConfig, rotation_to_6d, task_space_layout
+from controllers.ik import rotation_to_6d, task_space_layout
 from robots.model import mujoco_frame_pose
 
 
@@ -173,14 +174,6 @@ GEOMETRY = {
         pitch_first=True,
     ),
 }
-
-
-def ik_config(suite: str) -> IKConfig:
-    """The IK configuration the experts' chunks are mapped with: the default for the Panda; for
-    ALOHA minimum distance 0.5 mm (QP 2 mm) and damping 1e-2 (see the module docstring)."""
-    if suite == "aloha":
-        return IKConfig(min_distance=0.0005, collision_margin=0.0015, damping=1e-2)
-    return IKConfig()
 
 
 # ---------------------------------------------------------------------------------- geometry

@@ -133,13 +133,12 @@ def audit(
     robot: str, chunks: int, *, horizon: int = 16, seed: int = 0, config: IKConfig | None = None
 ) -> dict[str, AuditCounts]:
     """Audit `chunks` chunks of every kind (new collision-free seed each) in `robot`'s default
-    scene, with the IK of `config` (default: the experts' `ik_config`) on the scene's table."""
-    from bicpo_wbc.sim.experts import ik_config
-
+    scene, with the IK of `config` (default: the robot's own, `IKConfig.for_robot`) on the
+    scene's table."""
     if chunks < 1 or horizon < 1:
         raise AuditError(f"chunks {chunks} and horizon {horizon} must be >= 1")
     scene = make_scene(robot)
-    ik = ChunkIK(scene.robot, ik_config(robot) if config is None else config, table=scene.table)
+    ik = ChunkIK(scene.robot, IKConfig.for_robot(scene.robot.spec) if config is None else config, table=scene.table)
     rng = np.random.default_rng(seed)
     results = {}
     for kind in CHUNK_KINDS:

@@ -96,7 +96,6 @@ class MambaBlock(nn.Module):
 
     def forward(self, u: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """u (B, T, d), mask (B, T) bool (True on real steps) -> (B, T, d)."""
-        steps = u.shape[1]
         keep = mask.unsqueeze(-1).to(u.dtype)
         x, gate = self.in_proj(self.norm(u)).chunk(2, dim=-1)
         x = F.silu(self._causal_conv(x * keep))
