@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.data import Episode, generate_episodes
 from bicpo_wbc.episodes import EXPERT_SECONDS, run_episode
 from bicpo_wbc.executor import ChunkRequest, RandomDelay
@@ -33,7 +34,7 @@ from bicpo_wbc.train.bundle import Bundle, load_bundle
 from controllers.ik import ChunkIK
 
 
-class CorrectionError(ValueError):
+class CorrectionError(BicpoError, ValueError):
     """A bundle that cannot drive correction episodes, or a bad takeover."""
 
 

@@ -66,6 +66,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from bicpo_wbc.errors import BicpoError
+
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -114,7 +116,7 @@ _TASKS_PANDAS_METADATA = {
 }  # fmt: skip
 
 
-class DatasetError(ValueError):
+class DatasetError(BicpoError, ValueError):
     """A dataset folder that is missing, incomplete, or inconsistent; names the file."""
 
 

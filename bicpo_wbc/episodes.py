@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.data import Episode
 from bicpo_wbc.executor import (
     AsyncExecutor,
@@ -62,7 +63,7 @@ from controllers.timing import ServoState
 SourceFactory = Callable[[Scene, Task, np.random.Generator], ChunkSource]
 
 
-class EpisodeError(ValueError):
+class EpisodeError(BicpoError, ValueError):
     """Bad arguments to an episode: an empty chain, a non-positive budget, mixed alignments."""
 
 

@@ -20,8 +20,10 @@ from controllers.errors import real_array
 from controllers.timing import POSITION_SLACK, JointTiming, ServoState
 from robots.model import Robot
 
+from bicpo_wbc.errors import BicpoError
 
-class RolloutError(ValueError):
+
+class RolloutError(BicpoError, ValueError):
     """Bad input to the rollout: shapes, non-numeric or non-finite values, k < 1, commands outside
     the limits, a request state outside its limits (its last command included)."""
 

@@ -29,6 +29,8 @@ import time  # noqa: E402
 from importlib import resources  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from bicpo_wbc.errors import BicpoError
+
 #: Policy kinds the main job runs, and the bundles of its comparison rows per kind.
 POLICIES = ("bicpo", "flow-matching", "rtc", "legato")
 _ROWS = {
@@ -40,7 +42,7 @@ _ROWS = {
 _NAIVE = ("flow matching, naive async", "flow-matching")
 
 
-class UsageError(ValueError):
+class UsageError(BicpoError, ValueError):
     """A bad command-line value; printed as one line."""
 
 

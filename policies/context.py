@@ -28,10 +28,11 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from policies.errors import PolicyError
 from policies.base import PolicyBatch
 
 
-class ContextError(ValueError):
+class ContextError(PolicyError, ValueError):
     """A batch whose conditioning tensors do not match the encoder (shape, dtype, token id)."""
 
 

@@ -25,12 +25,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from policies.errors import PolicyError
+
 PAD_ID, UNK_ID = 0, 1
 
 _WORD = re.compile(r"[a-z]+")
 
 
-class EncoderError(ValueError):
+class EncoderError(PolicyError, ValueError):
     """Bad input to an encoder: shapes, vocabularies, token ids out of range."""
 
 

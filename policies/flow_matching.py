@@ -22,6 +22,7 @@ from typing import Callable, Literal
 import torch
 from torch import nn
 
+from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.context import Block, Context, ContextEncoder
 
@@ -32,7 +33,7 @@ BETA_SCHEDULE_S = 0.999
 BETA_SCHEDULE_A = 1.5
 
 
-class FlowMatchingError(ValueError):
+class FlowMatchingError(PolicyError, ValueError):
     """A bad flow-matching configuration or input (shape, missing field, value out of range)."""
 
 

@@ -36,6 +36,7 @@ from typing import Any, Callable
 
 import torch
 
+from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.context import Context
 from policies.flow_matching import (
@@ -50,7 +51,7 @@ from policies.flow_matching import (
 )
 
 
-class LegatoError(ValueError):
+class LegatoError(PolicyError, ValueError):
     """A bad Legato configuration or input (delay, ramp, prefix)."""
 
 

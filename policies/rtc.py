@@ -41,12 +41,13 @@ from typing import Callable, Literal
 
 import torch
 
+from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.context import Context
 from policies.flow_matching import FlowMatchingPolicy, check_chunk, euler_sample
 
 
-class RTCError(ValueError):
+class RTCError(PolicyError, ValueError):
     """A bad RTC configuration or input (schedule, horizon, delay, prefix)."""
 
 

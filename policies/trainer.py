@@ -38,6 +38,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
+from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 
 CHECKPOINT_FORMAT = "bicpo-wbc-checkpoint-1"
@@ -47,11 +48,11 @@ CHECKPOINT_FORMAT = "bicpo-wbc-checkpoint-1"
 Batches = Union[Callable[[torch.Generator, int], PolicyBatch], Iterable[PolicyBatch]]
 
 
-class CheckpointError(ValueError):
+class CheckpointError(PolicyError, ValueError):
     """A checkpoint file that is missing, corrupt, or does not match the policy; names the file."""
 
 
-class TrainerError(RuntimeError):
+class TrainerError(PolicyError, RuntimeError):
     """A training run that cannot go on: non-finite loss, exhausted data, a bad config."""
 
 

@@ -279,6 +279,7 @@ def test_an_empty_instruction_or_scene_gives_finite_outputs():
     assert torch.isfinite(model.loss(empty, generator=gen()))
 
 
+@pytest.mark.slow
 def test_overfit_drives_the_structured_loss_down_an_order_of_magnitude():
     model, batch = make_model(), make_batch(dataclasses.replace(TINY), gen(), batch=8)
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)

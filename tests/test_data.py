@@ -226,6 +226,7 @@ def test_a_rewrite_leaves_no_file_of_the_earlier_dataset_behind(tmp_path):
     assert [e.seed for e in load_dataset(root).episodes] == [7]
 
 
+@pytest.mark.slow
 def test_one_scene_is_demonstrated_under_several_instructions():
     from bicpo_wbc.episodes import make_expert_episode, make_scene_instruction_episode
 

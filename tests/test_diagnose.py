@@ -23,6 +23,7 @@ def test_recolored_replaces_the_first_color_word_only():
     assert recolored("put the reddish block down") == []
 
 
+@pytest.mark.slow
 def test_the_diagnosis_measures_every_request_and_episode():
     robot, tokenizer = robots.load_robot("panda"), suite_tokenizer("panda")
     torch.manual_seed(0)

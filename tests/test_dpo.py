@@ -222,6 +222,7 @@ def test_dpo_refuses_what_it_cannot_train(panda_tokenizer):
         DPOConfig(beta=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["bicpo", "flow-matching"])
 def test_a_short_dpo_run_raises_the_preferred_relative_likelihood(kind, panda_tokenizer):
     policy = tiny_policy(kind, panda_tokenizer)

@@ -41,6 +41,7 @@ def test_panda_experts_succeed_through_the_executor(kind):
     assert result.jump > 0 and np.isfinite(result.trend)
 
 
+@pytest.mark.slow
 def test_an_aloha_handover_succeeds():
     result = expert_episode(1, "aloha", "handover", delay=4)
     assert result.success == (True,)

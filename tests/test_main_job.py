@@ -132,6 +132,7 @@ def test_a_methods_sampling_steps_replace_the_bicpo_bundles_own(monkeypatch, fol
     assert seen == [expected, expected]
 
 
+@pytest.mark.slow
 def test_the_main_job_runs_on_the_shipped_panda_policies(tmp_path, capsys):
     import json
 

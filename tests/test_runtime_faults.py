@@ -85,6 +85,7 @@ def test_a_failing_inference_leaves_the_chunk_running_then_brakes_to_rest(panda,
     assert all(np.array_equal(c, log.commands[17]) for c in list(log.commands)[18:])
 
 
+@pytest.mark.slow
 def test_soak_thousands_of_handoffs_without_drift_growth_or_lost_cycles(panda, joint_safety):
     source = FaultySource(panda, fault=None, fault_from=10**9, horizon_length=4)
     servo = MujocoServo(panda)

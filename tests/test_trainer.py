@@ -156,6 +156,7 @@ def test_a_one_shot_iterator_that_runs_out_is_an_error():
         Trainer(nano(), items, config=run_config(steps=3)).fit()
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_end_with_identical_parameters(tmp_path):
     path = os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
     env = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1"}

@@ -1,7 +1,9 @@
 """Exceptions raised by the simulation package."""
 
+from bicpo_wbc.errors import BicpoError
 
-class SimError(Exception):
+
+class SimError(BicpoError):
     """Base class of the simulation package's errors."""
 
 

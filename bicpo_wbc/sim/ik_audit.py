@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.sim.scenes import Scene, make_scene
 from controllers.ik import ChunkIK, IKConfig, task_space_chunk
 
@@ -40,7 +41,7 @@ PENETRATION_TOLERANCE = 1e-3
 CHUNK_KINDS = ("walk", "reach", "table", "self")
 
 
-class AuditError(ValueError):
+class AuditError(BicpoError, ValueError):
     """A bad audit argument: an unknown chunk kind, a horizon or a count below 1."""
 
 

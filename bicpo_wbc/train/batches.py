@@ -36,6 +36,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.data import Dataset
 from bicpo_wbc.rollout import HandoffRollout
 from bicpo_wbc.train.referents import named_objects
@@ -59,7 +60,7 @@ STD_FLOOR = 1e-2
 ROTATION_STD_FLOOR = 5e-2
 
 
-class PairError(ValueError):
+class PairError(BicpoError, ValueError):
     """Inconsistent training-pair layout or data."""
 
 

@@ -16,6 +16,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.train.batches import Normalizer, PairLayout
 from policies.base import ChunkPolicy
 from policies.bicpo_vla import BicpoVLA
@@ -35,7 +36,7 @@ POLICY_CLASSES: dict[str, type[ChunkPolicy]] = {
 }
 
 
-class BundleError(ValueError):
+class BundleError(BicpoError, ValueError):
     """A bundle that is missing, corrupt, or built for something else; names the file."""
 
 

@@ -29,6 +29,7 @@ import numpy as np
 import safetensors.numpy
 import torch
 
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.costs import continuation_costs, prefer
 from bicpo_wbc.executor import AsyncExecutor, ChunkRequest, RandomDelay
 from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
@@ -46,7 +47,7 @@ PAIRS_FORMAT = "bicpo-wbc-preference-pairs/1"
 _NOISE_STREAM, _ENERGY_STREAM, _EPISODE_STREAM = 0, 1, 2
 
 
-class CandidateError(ValueError):
+class CandidateError(BicpoError, ValueError):
     """Inconsistent requests, candidates or pairs, or a file that does not hold them; names the
     bad value or the file."""
 

@@ -51,6 +51,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.train.batches import Pairs
 from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer
 from policies.base import ChunkPolicy, PolicyBatch
@@ -60,7 +61,7 @@ from policies.legato import LegatoPolicy
 from policies.rtc import RTCSampler
 
 
-class DPOError(ValueError):
+class DPOError(BicpoError, ValueError):
     """A bad DPO configuration, input or run (unknown policy kind, mismatched data, non-finite loss)."""
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.sim.objects import CATEGORIES, COLORS
 from bicpo_wbc.sim.observations import TOKEN_DIM, TOKEN_LAYOUT
 from policies.encoders import WordTokenizer
@@ -35,7 +36,7 @@ REFERENT_SLOTS = 2
 _COLOR_ORDER = tuple(COLORS)
 
 
-class ReferentError(ValueError):
+class ReferentError(BicpoError, ValueError):
     """Object tokens that do not have the simulator's token layout."""
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from policies.errors import PolicyError
 
-class BicpoConfigError(ValueError):
+
+class BicpoConfigError(PolicyError, ValueError):
     """An inconsistent BicpoConfig; the message names the field and the bad value."""
 
 

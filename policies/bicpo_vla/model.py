@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.bicpo_vla.behavior import BehaviorMemory, HistoryEncoder, InstructionRouter, PriorDecoder, VisualSelector
 from policies.bicpo_vla.config import BicpoConfig
@@ -30,7 +31,7 @@ from policies.bicpo_vla.haar import HaarTransform, TimeSplit
 from policies.encoders import ImageTokenizer, LanguageEncoder, ObjectTokenizer, masked_mean
 
 
-class PolicyInputError(ValueError):
+class PolicyInputError(PolicyError, ValueError):
     """A PolicyBatch, condition or tensor that does not fit the model; the message says which."""
 
 
