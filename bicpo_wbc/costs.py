@@ -16,8 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bicpo_wbc.errors import BicpoError
 
-class CostError(ValueError):
+
+class CostError(BicpoError, ValueError):
     """Bad input to the continuation costs: shapes, non-finite values, k < 2."""
 
 
@@ -92,6 +94,72 @@ def continuation_costs(
     jump = np.sum(w * step**2, axis=-1)
     trend = np.sum(w * (step - (last - before_last)) ** 2, axis=-1)
     return ContinuationCosts(jump=jump, trend=trend, total=lambda_jump * jump + lambda_trend * trend)
+
+
+def step_costs(commands: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """||u_t - u_{t-1}||_W^2 of an executed command stream, for t = 1..T-1.
+
+    Args:
+        commands: (T, n) the executed commands, one per control cycle, T >= 1.
+        scales: (n,) the diagonal of W, >= 0.
+
+    Returns:
+        (T-1,) step costs, rad^2.
+
+    Raises:
+        CostError: wrong shapes, non-finite or negative values.
+    """
+    u = _finite("commands", commands)
+    w = _finite("scales", scales)
+    if w.ndim != 1 or np.any(w < 0):
+        raise CostError(f"scales must be a non-negative vector (n,), got shape {w.shape}")
+    if u.ndim != 2 or u.shape[0] < 1 or u.shape[1] != w.shape[0]:
+        raise CostError(f"commands have shape {u.shape}, expected (T, {w.shape[0]}) with T >= 1")
+    return np.sum(w * np.diff(u, axis=0) ** 2, axis=-1)
+
+
+def seam_ratios(commands: np.ndarray, handoff_cycles, scales: np.ndarray) -> np.ndarray:
+    """Each handoff's J_jump over the mean same-W step cost of the policy's own interior steps
+    (DESIGN.md, "Measuring a claim"): 1.0 means the seam is as smooth as the chunk.
+
+    A handoff at cycle c executes a_0 = u_c after u_{c-1}, so its J_jump is ||u_c - u_{c-1}||_W^2.
+    The interior steps are the steps u_{t-1} -> u_t of the same stream after the first handoff
+    (before it the robot holds its setpoint) that are no handoff: t > c_first, t not in
+    `handoff_cycles`.
+
+    Args:
+        commands: (T, n) the episode's executed commands, one per control cycle.
+        handoff_cycles: (H,) the cycles at which a new chunk took over, strictly increasing,
+            each in 1..T-1.
+        scales: (n,) the diagonal of W, >= 0.
+
+    Returns:
+        (H,) seam ratios: nan for every handoff of a stream without interior steps; where the
+        interior steps all cost 0, inf for a handoff with J_jump > 0 and 1.0 for one without.
+
+    Raises:
+        CostError: bad shapes or values, handoff cycles out of range or not increasing.
+    """
+    steps = step_costs(commands, scales)
+    cycles = np.asarray(handoff_cycles)
+    if cycles.ndim != 1 or (cycles.size and not np.issubdtype(cycles.dtype, np.integer)):
+        raise CostError(f"handoff_cycles must be a vector of ints (H,), got {cycles.dtype} of shape {cycles.shape}")
+    if cycles.size == 0:
+        return np.zeros(0)
+    if cycles[0] < 1 or cycles[-1] > steps.size or np.any(np.diff(cycles) <= 0):
+        raise CostError(
+            f"handoff cycles must increase strictly within 1..{steps.size} (T = {steps.size + 1} commands)"
+        )
+    jumps = steps[cycles - 1]  # step t = c is steps[c - 1]
+    interior = np.ones(steps.size, dtype=bool)
+    interior[: cycles[0]] = False  # steps t <= c_first
+    interior[cycles - 1] = False
+    if not interior.any():
+        return np.full(cycles.size, np.nan)
+    scale = float(steps[interior].mean())
+    if scale == 0.0:
+        return np.where(jumps > 0, np.inf, 1.0)
+    return jumps / scale
 
 
 def prefer(cost_0: float, cost_1: float, threshold: float) -> Preference | None:
