@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import robots
+from bicpo_wbc.cli import non_negative_int, positive_int
 from bicpo_wbc.episodes import expert_factory, run_episode
 from bicpo_wbc.evaluate import POLICY_SECONDS, delay_schedule
 from bicpo_wbc.executor import ChunkRequest, FixedDelay
@@ -161,13 +163,13 @@ def report(diagnosis: Diagnosis) -> str:
     ])  # fmt: skip
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Shadow error, instruction sensitivity and closed-loop approach.")
-    parser.add_argument("--robot", default="panda")
+    parser.add_argument("--robot", choices=robots.available_robots(), default="panda")
     parser.add_argument("--bundle", required=True, type=Path)
-    parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    parser.add_argument("--episodes", type=positive_int, default=10)
+    parser.add_argument("--seed", type=non_negative_int, default=0)
+    args = parser.parse_args(argv)
     bundle = load_bundle(args.bundle, robot=args.robot)
     print(report(diagnose(bundle, args.robot, episodes=args.episodes, seed=args.seed)))
 

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 import robots
+from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_int
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
@@ -296,33 +297,33 @@ def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, co
                              bundles / f"ablation-{name}", None, seed=seed, config=config)  # fmt: skip
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     defaults = PipelineConfig()
     parser = argparse.ArgumentParser(description="Build every policy bundle of a robot from scratch.")
     parser.add_argument("--robot", required=True, choices=robots.available_robots())
     parser.add_argument("--out", required=True, type=Path)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--demonstrations", type=int, default=defaults.demonstrations)
-    parser.add_argument("--instructions-per-scene", type=int, default=defaults.instructions_per_scene)
-    parser.add_argument("--steps", type=int, default=defaults.bicpo.steps, help="BICPO-VLA imitation steps")
-    parser.add_argument("--warmup-steps", type=int, default=defaults.bicpo.warmup_steps)
-    parser.add_argument("--lr", type=float, default=defaults.bicpo.lr, help="BICPO-VLA peak learning rate")
-    parser.add_argument("--warmup-lr", type=float, default=defaults.bicpo.warmup_lr,
+    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--demonstrations", type=positive_int, default=defaults.demonstrations)
+    parser.add_argument("--instructions-per-scene", type=positive_int, default=defaults.instructions_per_scene)
+    parser.add_argument("--steps", type=positive_int, default=defaults.bicpo.steps, help="BICPO-VLA imitation steps")
+    parser.add_argument("--warmup-steps", type=non_negative_int, default=defaults.bicpo.warmup_steps)
+    parser.add_argument("--lr", type=positive_float, default=defaults.bicpo.lr, help="BICPO-VLA peak learning rate")
+    parser.add_argument("--warmup-lr", type=positive_float, default=defaults.bicpo.warmup_lr,
                         help="BICPO-VLA warm-up peak learning rate")
     parser.add_argument("--proprio", choices=PROPRIO_KINDS, default=defaults.bicpo.proprio)
-    parser.add_argument("--history-dropout", type=float, default=defaults.bicpo.history_dropout)
-    parser.add_argument("--host-steps", type=int, default=defaults.host_steps)
-    parser.add_argument("--host-lr", type=float, default=defaults.host_lr)
-    parser.add_argument("--dpo-steps", type=int, default=defaults.dpo_steps)
-    parser.add_argument("--dpo-beta-scale", type=float, default=defaults.dpo_beta_scale,
+    parser.add_argument("--history-dropout", type=fraction, default=defaults.bicpo.history_dropout)
+    parser.add_argument("--host-steps", type=positive_int, default=defaults.host_steps)
+    parser.add_argument("--host-lr", type=positive_float, default=defaults.host_lr)
+    parser.add_argument("--dpo-steps", type=non_negative_int, default=defaults.dpo_steps)
+    parser.add_argument("--dpo-beta-scale", type=positive_float, default=defaults.dpo_beta_scale,
                         help="each preference stage's beta over its pairs' mean energy")
-    parser.add_argument("--corrections", type=int, default=defaults.corrections,
+    parser.add_argument("--corrections", type=non_negative_int, default=defaults.corrections,
                         help="correction episodes per round (0: demonstrations only)")
-    parser.add_argument("--correction-steps", type=int, default=defaults.correction_steps,
+    parser.add_argument("--correction-steps", type=positive_int, default=defaults.correction_steps,
                         help="imitation steps of the policy that drives each round of corrections")
     parser.add_argument("--no-legato", action="store_true", help="skip the Legato host")
     parser.add_argument("--no-ablations", action="store_true", help="skip table 4's variants")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     config = dataclasses.replace(
         defaults, demonstrations=args.demonstrations, instructions_per_scene=args.instructions_per_scene,
         bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,

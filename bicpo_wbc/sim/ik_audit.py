@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+import robots
+from bicpo_wbc.cli import non_negative_int, positive_int
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.sim.scenes import Scene, make_scene
 from controllers.ik import ChunkIK, IKConfig, task_space_chunk
@@ -153,13 +155,11 @@ def audit(
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robot", choices=("panda", "aloha"), default="panda")
-    parser.add_argument("--chunks", type=int, default=1000, help="chunks per kind (default 1000)")
-    parser.add_argument("--horizon", type=int, default=16)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--robot", choices=robots.available_robots(), default="panda")
+    parser.add_argument("--chunks", type=positive_int, default=1000, help="chunks per kind (default 1000)")
+    parser.add_argument("--horizon", type=positive_int, default=16)
+    parser.add_argument("--seed", type=non_negative_int, default=0)
     args = parser.parse_args(argv)
-    if args.chunks < 1 or args.horizon < 1:
-        parser.error("--chunks and --horizon must be >= 1")
     print(f"{args.robot}: {args.chunks} chunks per kind of H = {args.horizon}, seed {args.seed}; "
           f"penetrating: deeper than {PENETRATION_TOLERANCE * 1e3:g} mm")  # fmt: skip
     print(f"{'kind':6s} {'chunks':>7s} {'waypoints':>10s} {'valid wp':>9s} {'pen.':>6s} {'pen. valid':>10s}  deepest")

@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 
 import robots
+from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_int
 from bicpo_wbc.data import load_dataset
 from bicpo_wbc.sim import all_tasks, make_scene
 from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
@@ -280,7 +281,7 @@ def continue_training(
                       progress=progress, history_dropout=history_dropout)  # fmt: skip
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Imitation and continuation warm-up from demonstrations.")
     parser.add_argument("--robot", required=True, choices=robots.available_robots())
     parser.add_argument("--data", required=True, type=Path, help="demonstration dataset folder")
@@ -290,13 +291,13 @@ def main() -> None:
                         help="a BICPO-VLA bundle to train further on --data (one --stage)")
     parser.add_argument("--stage", choices=CONTINUED_STAGES, default="imitation",
                         help="the stage --continue-from trains (default imitation)")
-    parser.add_argument("--steps", type=int, default=3000, help="optimizer steps per stage")
-    parser.add_argument("--lr", type=float, default=3e-4, help="peak learning rate")
-    parser.add_argument("--history-dropout", type=float, default=0.0)
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=positive_int, default=3000, help="optimizer steps per stage")
+    parser.add_argument("--lr", type=positive_float, default=3e-4, help="peak learning rate")
+    parser.add_argument("--history-dropout", type=fraction, default=0.0)
+    parser.add_argument("--batch-size", type=positive_int, default=64)
+    parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--out", required=True, type=Path)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if (args.policy is None) == (args.continue_from is None):
         parser.error("give exactly one of --policy and --continue-from")
     kwargs = {"steps": args.steps, "lr": args.lr, "seed": args.seed, "batch_size": args.batch_size,
