@@ -100,11 +100,11 @@ def step_costs(commands: np.ndarray, scales: np.ndarray) -> np.ndarray:
     """||u_t - u_{t-1}||_W^2 of an executed command stream, for t = 1..T-1.
 
     Args:
-        commands: (T, n) the executed commands, one per control cycle, T >= 1.
+        commands: (T, n) the executed commands, one per control cycle, T >= 0.
         scales: (n,) the diagonal of W, >= 0.
 
     Returns:
-        (T-1,) step costs, rad^2.
+        (max(T-1, 0),) step costs, rad^2.
 
     Raises:
         CostError: wrong shapes, non-finite or negative values.
@@ -113,8 +113,10 @@ def step_costs(commands: np.ndarray, scales: np.ndarray) -> np.ndarray:
     w = _finite("scales", scales)
     if w.ndim != 1 or np.any(w < 0):
         raise CostError(f"scales must be a non-negative vector (n,), got shape {w.shape}")
-    if u.ndim != 2 or u.shape[0] < 1 or u.shape[1] != w.shape[0]:
-        raise CostError(f"commands have shape {u.shape}, expected (T, {w.shape[0]}) with T >= 1")
+    if u.ndim != 2 or u.shape[1] != w.shape[0]:
+        raise CostError(f"commands have shape {u.shape}, expected (T, {w.shape[0]})")
+    if u.shape[0] < 2:
+        return np.zeros(0)
     return np.sum(w * np.diff(u, axis=0) ** 2, axis=-1)
 
 

@@ -7,14 +7,19 @@ table). Every method runs on the same episodes: episode i resets the
 suite's scene with seed (seed, i) and draws its instruction (or chain) from that state, so the
 methods face identical scenes and instructions. Per episode: success of each instruction, the
 chain depth reached, and the mean J_jump and J_trend of its handoffs (joint space, channel
-scales, eq:preference_cost).
+scales, eq:preference_cost). Each table reports per row the mean costs per handoff with
+bootstrap intervals over episodes, the seam ratio, the share of catastrophic handoffs and the
+costs of the successful episodes, and under it the first row paired against the others
+(`bicpo_wbc.stats`: success difference and McNemar test, cost ratios).
 
     python -m bicpo_wbc.evaluate
 
 runs all five tables on the shipped bundles (1 handoff quality, 2 delay robustness, 3 chains,
 4 ablations on the Panda suite; 5 handoff quality on the ALOHA suite) and writes each to
 docs/RESULTS.md between its own markers, so the file's other sections stay, with the plots next
-to it. `--robot`, `--bundles`, `--aloha-bundles`, `--episodes` and `--tables 1,4` select;
+to it. `--robot`, `--bundles`, `--aloha-bundles`, `--episodes`, `--seeds dev|test` (the named
+episode sets of SEED_SETS: dev for choices, test, the default, for the reported tables) and
+`--tables 1,4` select;
 `--sampling-steps 1` runs every BICPO-VLA bundle with the paper's two expert evaluations instead
 of the Euler steps its config names; `--workers 2` runs the episodes in two processes.
 
@@ -41,6 +46,9 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
+from bicpo_wbc.errors import BicpoError
+from bicpo_wbc import stats
+from bicpo_wbc.costs import seam_ratios
 from bicpo_wbc.episodes import EpisodeResult, SourceFactory, expert_factory, run_episode
 from bicpo_wbc.executor import ChunkMapper, DelaySchedule, FixedDelay, RandomDelay
 from bicpo_wbc.merging import MERGES, Merge
@@ -55,9 +63,16 @@ POLICY_SECONDS = {"panda": 20.0, "aloha": 25.0}
 #: its demonstrations were recorded with, `bicpo_wbc.episodes.expert_episode`).
 EXPERT_ROW = "scripted expert (upper bound)"
 EXPERT_HORIZON = 8
+#: The named episode sets: episode i of a set is seeded (seed, i) (`_run_job`), so sets with
+#: different seeds share no episode. "dev" is for every choice (hyperparameters, sampling steps,
+#: beta, learning rates; every choice made before these sets existed was made on seed 0),
+#: "test" only for the reported tables.
+SEED_SETS = {"dev": 0, "test": 1000}
+#: A handoff with J_jump above this (rad^2) is catastrophic: the robot feels it.
+CATASTROPHIC_JUMP = 0.05
 
 
-class EvaluationError(ValueError):
+class EvaluationError(BicpoError, ValueError):
     """A bad evaluation argument: an unknown merge, table or method kind, a worker count below 1."""
 
 
@@ -89,6 +104,17 @@ class Method:
             )
 
 
+def seed_set(name: str) -> int:
+    """The seed of the named episode set ("dev" or "test", SEED_SETS).
+
+    Raises:
+        EvaluationError: an unknown name.
+    """
+    if name not in SEED_SETS:
+        raise EvaluationError(f"seed set {name!r}: known sets are {sorted(SEED_SETS)}")
+    return SEED_SETS[name]
+
+
 def expert_method(name: str = EXPERT_ROW, merge: str = "replace") -> Method:
     """The scripted expert as a row: the suite's planners (`bicpo_wbc.episodes.expert_factory`)
     through the same executor, delay schedule and episodes as the policies, its chunks mapped
@@ -99,17 +125,26 @@ def expert_method(name: str = EXPERT_ROW, merge: str = "replace") -> Method:
 
 @dataclass
 class MethodResult:
-    """Per-episode outcomes of one method (of `kind`, `Method`) under one delay setting;
-    `policy_errors` holds what each request that raised in the policy said (the executor skipped
-    those requests)."""
+    """Per-episode outcomes of one method (of `kind`, `Method`) under one delay setting on the
+    episode set `seed` (episode i seeded (seed, i)); `policy_errors` holds what each request that
+    raised in the policy said (the executor skipped those requests).
+
+    Per episode: `success` of each instruction, chain `depth`, the mean `jump` and `trend` of its
+    handoffs, and of each handoff (H_i,) its J_jump (`handoff_jump`), J_trend (`handoff_trend`)
+    and seam ratio (`seam`, `bicpo_wbc.costs.seam_ratios`), rad^2 and dimensionless.
+    """
 
     name: str
     delay: str
     kind: Literal["policy", "expert"] = "policy"
+    seed: int = 0
     success: list[list[bool]] = field(default_factory=list)
     depth: list[int] = field(default_factory=list)
     jump: list[float] = field(default_factory=list)
     trend: list[float] = field(default_factory=list)
+    handoff_jump: list[np.ndarray] = field(default_factory=list)
+    handoff_trend: list[np.ndarray] = field(default_factory=list)
+    seam: list[np.ndarray] = field(default_factory=list)
     results: list[EpisodeResult] = field(default_factory=list)
     policy_errors: list[str] = field(default_factory=list)
 
@@ -117,6 +152,18 @@ class MethodResult:
     def success_rate(self) -> float:
         """Share of episodes whose first instruction succeeded."""
         return float(np.mean([s[0] for s in self.success])) if self.success else 0.0
+
+    def paired(self) -> dict:
+        """The row as `bicpo_wbc.stats.compare_paired` takes it: per episode (episodes,) the
+        first instruction's success, the summed J_jump and J_trend, the handoff count, and the
+        episode's identity (seed, i)."""
+        return {
+            "success": np.array([s[0] for s in self.success], dtype=bool),
+            "jump_sums": np.array([np.sum(h) for h in self.handoff_jump], dtype=np.float64),
+            "trend_sums": np.array([np.sum(h) for h in self.handoff_trend], dtype=np.float64),
+            "counts": np.array([len(h) for h in self.handoff_jump], dtype=np.float64),
+            "seeds": [(self.seed, i) for i in range(len(self.success))],
+        }
 
 
 def single_threaded() -> None:
@@ -152,15 +199,6 @@ def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float
     center = (p + z * z / (2 * trials)) / denominator
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
     return max(0.0, center - half), min(1.0, center + half)
-
-
-def mean_interval(values: list[float], z: float = 1.96) -> tuple[float, float]:
-    """Mean and the half-width of its 95% normal interval (0 for fewer than two values)."""
-    if not values:
-        return 0.0, 0.0
-    values = np.asarray(values, dtype=np.float64)
-    half = z * values.std(ddof=1) / math.sqrt(len(values)) if len(values) > 1 else 0.0
-    return float(values.mean()), float(half)
 
 
 def delay_schedule(delay: str, rng: np.random.Generator) -> DelaySchedule:
@@ -250,6 +288,9 @@ def evaluate_settings(
             raise EvaluationError(f"unknown merge {setting.method.merge!r}; known: {sorted(MERGES)}")
     for bundle in dict.fromkeys(setting.method.bundle for setting in settings if setting.method.kind == "policy"):
         load_bundle(bundle, robot=robot)
+    from robots import robot_spec
+
+    scales = robot_spec(robot).channel_scales
     seconds = POLICY_SECONDS[robot] if max_seconds is None else max_seconds
     jobs = [_EpisodeJob(setting, robot, seed, i, seconds) for setting in settings for i in range(episodes)]
     bar = functools.partial(tqdm, total=len(jobs), desc=f"{robot} episodes", disable=not progress, leave=False)
@@ -267,12 +308,18 @@ def evaluate_settings(
             pool.shutdown(cancel_futures=True)
     results = []
     for j, setting in enumerate(settings):
-        result = MethodResult(setting.method.name, setting.delay, setting.method.kind)
+        result = MethodResult(setting.method.name, setting.delay, setting.method.kind, seed)
         for episode in outcomes[j * episodes : (j + 1) * episodes]:
+            handoffs = list(episode.log.handoffs)
             result.success.append(list(episode.success))
             result.depth.append(episode.depth)
             result.jump.append(episode.jump)
             result.trend.append(episode.trend)
+            result.handoff_jump.append(np.array([h.jump for h in handoffs], dtype=np.float64))
+            result.handoff_trend.append(np.array([h.trend for h in handoffs], dtype=np.float64))
+            commands = np.array(list(episode.log.commands), dtype=np.float64).reshape(-1, len(scales))
+            cycles = np.array([h.cycle for h in handoffs], dtype=np.int64)
+            result.seam.append(seam_ratios(commands, cycles, scales))
             result.results.append(episode)
             result.policy_errors += [e.detail for e in episode.log.events if e.kind == "source_error"]
         results.append(result)
@@ -361,33 +408,157 @@ def _run_job(job: _EpisodeJob, bench: _Bench | None = None, on_cycle=None) -> Ep
     )
 
 
+def row_summary(r: MethodResult, *, resamples: int = stats.DEFAULT_RESAMPLES, seed: int = 0) -> dict:
+    """Every number of a row, JSON-ready.
+
+    Success is the first instruction's, with its Wilson interval. Costs are means per handoff,
+    pooled over the episodes, with 95% cluster bootstrap intervals over episodes
+    (`bicpo_wbc.stats.pooled_mean_interval`, `resamples` draws from `seed`) as [mean, low, high];
+    beside them the median J_jump over handoffs, the handoffs with J_jump > CATASTROPHIC_JUMP,
+    the mean and median seam ratio (handoffs where it is defined), and the mean costs over the
+    episodes whose first instruction succeeded (nan without any).
+
+    Raises:
+        StatsError: a row without episodes.
+    """
+    row = r.paired()
+    n, wins = len(r.success), int(row["success"].sum())
+    common = {"resamples": resamples, "seed": seed}
+    jumps = np.concatenate(r.handoff_jump) if r.handoff_jump else np.zeros(0)
+    seams = np.concatenate(r.seam) if r.seam else np.zeros(0)
+    seams = seams[~np.isnan(seams)]
+    ok = row["success"]
+    counts_ok = row["counts"][ok].sum()
+    return {
+        "method": r.name,
+        "kind": r.kind,
+        "delay": r.delay,
+        "seed": r.seed,
+        "episodes": n,
+        "success_rate": wins / max(n, 1),
+        "success_ci95": list(wilson_interval(wins, n)),
+        "j_jump": stats.pooled_mean_interval(row["jump_sums"], row["counts"], **common).as_list(),
+        "j_trend": stats.pooled_mean_interval(row["trend_sums"], row["counts"], **common).as_list(),
+        "handoffs": int(jumps.size),
+        "j_jump_median": float(np.median(jumps)) if jumps.size else math.nan,
+        "catastrophic_threshold": CATASTROPHIC_JUMP,
+        "catastrophic_handoffs": int(np.sum(jumps > CATASTROPHIC_JUMP)),
+        "catastrophic_share": float(np.mean(jumps > CATASTROPHIC_JUMP)) if jumps.size else math.nan,
+        "seam_ratio_mean": float(np.mean(seams)) if seams.size else math.nan,
+        "seam_ratio_median": float(np.median(seams)) if seams.size else math.nan,
+        "seam_ratio_handoffs": int(seams.size),
+        "successes": {
+            "episodes": wins,
+            "j_jump": float(row["jump_sums"][ok].sum() / counts_ok) if counts_ok else math.nan,
+            "j_trend": float(row["trend_sums"][ok].sum() / counts_ok) if counts_ok else math.nan,
+        },
+        "depth": list(r.depth),
+        "avg_length": stats.mean_interval(np.array(r.depth, dtype=np.float64), **common).as_list(),
+    }
+
+
+def _cost(interval: list[float]) -> str:
+    mean, low, high = interval
+    if math.isnan(mean):
+        return "n/a"
+    return f"{mean:.2e} [{low:.1e}, {high:.1e}]"
+
+
+def _value(x: float, spec: str) -> str:
+    return "n/a" if math.isnan(x) else format(x, spec)
+
+
+def _shared_columns(s: dict) -> str:
+    """J_jump, J_trend, seam ratio, catastrophic share and success-only J_jump of a row."""
+    share = _value(s["catastrophic_share"], ".1%") + f" ({s['catastrophic_handoffs']}/{s['handoffs']})"
+    seam = _value(s["seam_ratio_mean"], ".2f") + " (" + _value(s["seam_ratio_median"], ".2f") + ")"
+    return (f"{_cost(s['j_jump'])} | {_cost(s['j_trend'])} | {seam} | {share} | "
+            f"{_value(s['successes']['j_jump'], '.2e')} |")  # fmt: skip
+
+
+_COST_HEADER = (f"J_jump (rad²) [95% CI] | J_trend (rad²) [95% CI] | seam ratio mean (median) | "
+                f"J_jump > {CATASTROPHIC_JUMP} | J_jump, successes |")  # fmt: skip
+
+
 def table(results: list[MethodResult], *, chains: bool = False) -> str:
-    """A Markdown table: SR with its Wilson interval, J_jump and J_trend with 95% intervals
-    (for chains, success at depth 1..5 and the average chain length instead of SR)."""
+    """A Markdown table: SR with its Wilson interval (for chains, success at depth 1..5 and the
+    average chain length with its bootstrap interval instead), mean J_jump and J_trend per
+    handoff with 95% bootstrap intervals over episodes, the mean (median) seam ratio, the share
+    of handoffs with J_jump > CATASTROPHIC_JUMP, and the mean J_jump of the successful episodes
+    (`row_summary`)."""
+    summaries = [row_summary(r) for r in results]
     if chains:
         depths = " | ".join(f"depth {d}" for d in range(1, 6))
-        header = f"| method | k | {depths} | avg. length | J_jump (rad²) | J_trend (rad²) |"
-        lines = [header, "|" + "---|" * 10]
-        for r in results:
+        lines = [f"| method | k | {depths} | avg. length [95% CI] | {_COST_HEADER}", "|" + "---|" * 13]
+        for r, s in zip(results, summaries):
             depth = np.array(r.depth)
             rates = [f"{np.mean(depth >= d):.0%}" for d in range(1, 6)]
-            mean, half = mean_interval(list(map(float, depth)))
-            (jump, jh), (trend, th) = mean_interval(r.jump), mean_interval(r.trend)
-            lines.append(f"| {r.name} | {r.delay} | " + " | ".join(rates) + f" | {mean:.2f} ± {half:.2f} | "
-                         f"{jump:.2e} ± {jh:.1e} | {trend:.2e} ± {th:.1e} |")  # fmt: skip
+            mean, low, high = s["avg_length"]
+            lines.append(f"| {r.name} | {r.delay} | " + " | ".join(rates) + f" | {mean:.2f} [{low:.2f}, {high:.2f}] | "
+                         + _shared_columns(s))  # fmt: skip
         return "\n".join(lines + _error_notes(results))
-    lines = ["| method | k | episodes | SR (95% CI) | J_jump (rad²) | J_trend (rad²) |", "|---|---|---|---|---|---|"]
-    for r in results:
-        n = len(r.success)
-        wins = sum(s[0] for s in r.success)
-        low, high = wilson_interval(wins, n)
-        jump, jh = mean_interval(r.jump)
-        trend, th = mean_interval(r.trend)
+    lines = [f"| method | k | episodes | SR (95% CI) | {_COST_HEADER}", "|" + "---|" * 9]
+    for r, s in zip(results, summaries):
+        low, high = s["success_ci95"]
         lines.append(
-            f"| {r.name} | {r.delay} | {n} | {wins / max(n, 1):.0%} ({low:.0%}-{high:.0%}) | "
-            f"{jump:.2e} ± {jh:.1e} | {trend:.2e} ± {th:.1e} |"
+            f"| {r.name} | {r.delay} | {s['episodes']} | {s['success_rate']:.0%} ({low:.0%}-{high:.0%}) | "
+            + _shared_columns(s)
         )
     return "\n".join(lines + _error_notes(results))
+
+
+def paired_comparisons(
+    results: list[MethodResult], reference: int = 0, *, resamples: int = stats.DEFAULT_RESAMPLES, seed: int = 0
+) -> list[tuple[int, stats.PairedComparison]]:
+    """The reference row against every other row of the same delay setting, on the same
+    episodes: `bicpo_wbc.stats.compare_paired` with the other row as A and the reference as B
+    (a success difference of reference minus row, cost ratios of reference over row), as
+    (index of the row in `results`, comparison).
+
+    Raises:
+        StatsError: a row ran on other episodes than the reference (count or seed).
+    """
+    if not results:
+        return []
+    ref = results[reference]
+    pairs = []
+    for j, r in enumerate(results):
+        if j != reference and r.delay == ref.delay:
+            pairs.append((j, stats.compare_paired(r.paired(), ref.paired(), resamples=resamples, seed=seed)))
+    return pairs
+
+
+def comparison_table(results: list[MethodResult], reference: int = 0) -> str:
+    """Markdown of `paired_comparisons`: the reference row minus (over) each other row of its
+    delay setting; empty without another such row."""
+    pairs = paired_comparisons(results, reference)
+    if not pairs:
+        return ""
+    ref = results[reference]
+    lines = [
+        (
+            f"Paired against {ref.name} (k = {ref.delay}), on the same {pairs[0][1].episodes} episodes; "
+            f"95% paired bootstrap intervals over episodes ({stats.DEFAULT_RESAMPLES} resamples), "
+            "ratios of mean cost per handoff, McNemar exact test on the discordant episodes:"
+        ),
+        "",
+        (
+            f"| {ref.name} against | SR difference [95% CI] | McNemar p (only row, only {ref.name}) | "
+            "J_jump ratio [95% CI] | J_trend ratio [95% CI] |"
+        ),
+        "|---|---|---|---|---|",
+    ]
+    for j, c in pairs:
+        r, d = results[j], c.success_difference
+        ratios = [
+            "n/a" if math.isnan(x.estimate) else f"{x.estimate:.2f} [{x.low:.2f}, {x.high:.2f}]"
+            for x in (c.jump_ratio, c.trend_ratio)
+        ]
+        lines.append(
+            f"| {r.name} | {d.estimate:+.0%} [{d.low:+.0%}, {d.high:+.0%}] | {c.mcnemar_p:.3f} "
+            f"({c.discordant[0]}, {c.discordant[1]}) | {ratios[0]} | {ratios[1]} |"
+        )
+    return "\n".join(lines)
 
 
 def _error_notes(results: list[MethodResult]) -> list[str]:
@@ -401,25 +572,31 @@ def _error_notes(results: list[MethodResult]) -> list[str]:
     return ["", *notes] if notes else []
 
 
-def as_json(results: list[MethodResult]) -> list[dict]:
-    """JSON-ready rows of the per-method summaries."""
-    rows = []
-    for r in results:
-        n, wins = len(r.success), sum(s[0] for s in r.success)
-        rows.append(
-            {
-                "method": r.name,
-                "kind": r.kind,
-                "delay": r.delay,
-                "episodes": n,
-                "success_rate": wins / max(n, 1),
-                "success_ci95": wilson_interval(wins, n),
-                "j_jump": mean_interval(r.jump),
-                "j_trend": mean_interval(r.trend),
-                "depth": r.depth,
+def as_json(results: list[MethodResult], reference: int | None = 0) -> list[dict]:
+    """JSON-ready rows (`row_summary`, nan as None); with a `reference` row, every other row of
+    its delay setting carries "paired": the reference against it (`paired_comparisons`)."""
+    rows = [row_summary(r) for r in results]
+    if reference is not None and results:
+        for j, c in paired_comparisons(results, reference):
+            rows[j]["paired"] = {
+                "reference": results[reference].name,
+                "episodes": c.episodes,
+                "success_difference": c.success_difference.as_list(),
+                "discordant": list(c.discordant),
+                "mcnemar_p": c.mcnemar_p,
+                "jump_ratio": c.jump_ratio.as_list(),
+                "trend_ratio": c.trend_ratio.as_list(),
             }
-        )
-    return rows
+    return _nan_to_none(rows)
+
+
+def _nan_to_none(x):
+    """`x` with every nan float replaced by None (JSON null)."""
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nan_to_none(v) for v in x]
+    return None if isinstance(x, float) and math.isnan(x) else x
 
 
 def _trace(axis, result: MethodResult, channel: int, cycles: int, color, style: str) -> None:
@@ -648,43 +825,54 @@ def run_table(
     bundles: Path,
     *,
     episodes: int,
-    seed: int,
+    seeds: str,
     figures: Path,
     sampling_steps: int | None = None,
     workers: int = 1,
 ) -> str:
     """The Markdown of one table (see TABLE_TITLES; table 5 is table 1 on the robot given, the
-    ALOHA suite from `main`), under its heading and with the command that reproduces it.
+    ALOHA suite from `main`) on the named episode set `seeds` ("dev" or "test", SEED_SETS),
+    under its heading and with the command that reproduces it, and below it the first row
+    paired against every other row of its delay (`comparison_table`).
     `sampling_steps` overrides the BICPO-VLA bundles' own (`Method`); `workers` processes run
     the episodes (`evaluate_settings`: the numbers do not depend on it)."""
     if number not in TABLE_TITLES:
         raise EvaluationError(f"table {number}: known tables are {sorted(TABLE_TITLES)}")
+    seed = seed_set(seeds)
     bundle_flag = "--aloha-bundles" if number == 5 else "--bundles"
     shown = bundles.resolve().relative_to(Path.cwd()) if bundles.resolve().is_relative_to(Path.cwd()) else bundles
-    command = f"python -m bicpo_wbc.evaluate --tables {number} {bundle_flag} {shown} --episodes {episodes} --seed {seed}"
+    command = f"python -m bicpo_wbc.evaluate --tables {number} {bundle_flag} {shown} --episodes {episodes} --seeds {seeds}"
     if number != 5:
         command += f" --robot {robot}"
     if sampling_steps is not None:
         command += f" --sampling-steps {sampling_steps}"
-    parts = [f"### Table {number}. {TABLE_TITLES[number]}", f"Command: `{command}`"]
+    which = "dev (for choices, not for reporting)" if seeds == "dev" else "test (reported, never tuned on)"
+    parts = [f"### Table {number}. {TABLE_TITLES[number]}", f"Command: `{command}`",
+             f"Episodes: the {which} set, seeds ({seed}, 0..{episodes - 1})."]  # fmt: skip
     run = functools.partial(evaluate_settings, robot=robot, episodes=episodes, seed=seed, workers=workers)
     if number in (1, 5):
         methods, missing = _methods(bundles, HANDOFF_ROWS, sampling_steps)
         results = run([Setting(m, "random") for m in methods])
         figure = plot_handoffs(results, figures / f"{robot}_handoffs.png", pairs=TRACE_PAIRS)
         parts.append(table(results))
+        parts.append(comparison_table(results))
         if missing:
             parts.append("Not built for this run: " + "; ".join(missing) + ".")
         parts.append(f"![handoff traces and cost distributions]({figure.name})")
     elif number == 2:
         methods, _ = _methods(bundles, DELAY_ROWS, sampling_steps)
-        parts.append(table(run([Setting(m, d) for m in methods for d in ("3", "4", "5", "random")])))
+        delays = ("3", "4", "5", "random")
+        results = run([Setting(m, d) for m in methods for d in delays])
+        parts.append(table(results))
+        parts += [comparison_table(results, reference=j) for j in range(len(delays))]
     else:
         methods, missing = _methods(bundles, DELAY_ROWS if number == 3 else ABLATION_ROWS, sampling_steps)
-        parts.append(table(run([Setting(m, "random", chain_length=5) for m in methods]), chains=True))
+        results = run([Setting(m, "random", chain_length=5) for m in methods])
+        parts.append(table(results, chains=True))
+        parts.append(comparison_table(results))
         if missing:
             parts.append("Not built for this run: " + "; ".join(missing) + ".")
-    return "\n\n".join(parts)
+    return "\n\n".join(p for p in parts if p)
 
 
 def write_section(path: Path, key: str, markdown: str) -> None:
@@ -712,7 +900,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--bundles", type=Path, default=None, help="bundles of tables 1-4 (default: the shipped ones)")
     parser.add_argument("--aloha-bundles", type=Path, default=packaged / "aloha", help="bundles of table 5")
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seeds", default="test", choices=sorted(SEED_SETS),
+        help="the episode set: dev for every choice of hyperparameter, test (default) for the reported tables",
+    )  # fmt: skip
     parser.add_argument("--tables", default="1,2,3,4,5", help="comma-separated table numbers, 1 to 5")
     parser.add_argument("--results", type=Path, default=Path("docs/RESULTS.md"))
     parser.add_argument(
@@ -728,6 +919,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--sampling-steps {args.sampling_steps}: expected at least 1")
     if args.workers < 1:
         parser.error(f"--workers {args.workers}: expected at least 1")
+    if args.episodes < 1:
+        parser.error(f"--episodes {args.episodes}: expected at least 1")
     try:
         tables = [int(t) for t in args.tables.split(",")]
         if not set(tables) <= set(TABLE_TITLES):
@@ -736,11 +929,11 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--tables {args.tables!r}: expected comma-separated numbers from 1 to 5")
     bundles = args.bundles or packaged / args.robot
     single_threaded()
-    stamp = f"{datetime.date.today()}, {platform.machine()} CPU, {args.episodes} episodes per row"
+    stamp = f"{datetime.date.today()}, {platform.machine()} CPU, {args.episodes} episodes per row, {args.seeds} seeds"
     for number in tables:
         robot, folder = ("aloha", args.aloha_bundles) if number == 5 else (args.robot, bundles)
         markdown = run_table(
-            number, robot, folder, episodes=args.episodes, seed=args.seed, figures=args.results.parent,
+            number, robot, folder, episodes=args.episodes, seeds=args.seeds, figures=args.results.parent,
             sampling_steps=args.sampling_steps, workers=args.workers,
         )  # fmt: skip
         write_section(args.results, f"{robot}:table{number}", f"{markdown}\n\n{stamp}")

@@ -7,9 +7,11 @@ the project's own commands), runs a set of fixed-seed episodes of the robot's ta
 asynchronous executor with inference delay, and prints success rate, J_jump and J_trend of the
 chosen policy beside the same policy without its continuation stage and beside the naive
 flow-matching host, and last the scripted expert that made the demonstrations, on the same
-episodes and delays, as the upper bound. It writes the table (Markdown and JSON), a plot of handoff traces and cost
-distributions, and with --render a GIF of one episode, to --out. --workers N runs the episodes in
-N processes, with the same numbers as one.
+episodes and delays, as the upper bound; beside them the seam ratio, the share of catastrophic
+handoffs and the costs of the successful episodes, and under the table the chosen policy paired
+against every other row (success difference, McNemar test, cost ratios). It writes the table
+(Markdown and JSON), a plot of handoff traces and cost distributions, and with --render a GIF of
+one episode, to --out. --workers N runs the episodes in N processes, with the same numbers as one.
 
 The module imports only the standard library at its top: `--help` and bad values answer at
 once, and torch, MuJoCo and Pinocchio load when the run starts.
@@ -94,7 +96,9 @@ def _parser() -> argparse.ArgumentParser:
         "--delay", default="3,4,5", help="inference delay k in control cycles: an int, a set '3,4,5' (default), or 'wallclock'"
     )
     parser.add_argument("--episodes", default="10", help="episodes per method (default 10)")
-    parser.add_argument("--seed", default="0", help="seed of the episode set (default 0)")
+    parser.add_argument(
+        "--seed", default="0", help="seed of the episode set (default 0: the dev set of bicpo_wbc.evaluate.SEED_SETS)"
+    )
     parser.add_argument("--out", default="bicpo_run", help="output folder (default ./bicpo_run)")
     parser.add_argument(
         "--workers", default=str(default_workers()),
@@ -148,8 +152,8 @@ def _run(
     robot: str, policy: str, delay: str, episodes: int, seed: int, out: Path, render: bool, train: bool, workers: int
 ) -> int:  # fmt: skip
     from bicpo_wbc.evaluate import (
-        Method, Setting, as_json, evaluate_settings, expert_method, plot_handoffs, render_episode, single_threaded,
-        table,
+        Method, Setting, as_json, comparison_table, evaluate_settings, expert_method, plot_handoffs, render_episode,
+        single_threaded, table,
     )  # fmt: skip
 
     single_threaded()
@@ -168,7 +172,7 @@ def _run(
     methods = [Method(name, bundles / folder) for name, folder in rows] + [expert_method()]
     settings = [Setting(method, delay) for method in methods]
     results = evaluate_settings(settings, robot, episodes=episodes, seed=seed, workers=workers)
-    markdown = table(results)
+    markdown = f"{table(results)}\n\n{comparison_table(results)}"
     print(markdown)
     (out / "results.md").write_text(
         f"# {robot}: {policy} with delay {delay}, {episodes} episodes, seed {seed}\n\n{markdown}\n"

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from bicpo_wbc.evaluate import MethodResult, mean_interval, table, wilson_interval, write_section
+from bicpo_wbc.evaluate import MethodResult, as_json, comparison_table, table, wilson_interval, write_section
 from bicpo_wbc.run import main, parse_delay
 
 
@@ -90,16 +90,32 @@ def test_intervals_by_hand():
     low, high = wilson_interval(8, 10)
     assert low == pytest.approx(0.4902, abs=1e-4) and high == pytest.approx(0.9433, abs=1e-4)
     assert wilson_interval(0, 0) == (0.0, 1.0)
-    mean, half = mean_interval([1.0, 2.0, 3.0])
-    assert mean == 2.0 and half == pytest.approx(1.96 * 1.0 / np.sqrt(3))
+
+
+def _result(name="m", scale=1.0, success=((True,), (False,))):
+    """A two-episode row: episode 0 with handoffs of J_jump 1e-3 and 3e-3, episode 1 with one of 0.08."""
+    jumps = [scale * np.array([1e-3, 3e-3]), scale * np.array([0.08])]
+    return MethodResult(
+        name, "random", success=[list(s) for s in success], depth=[int(s[0]) for s in success],
+        jump=[float(np.mean(j)) for j in jumps], trend=[1e-4, 1e-4], handoff_jump=jumps,
+        handoff_trend=[np.array([1e-4, 1e-4]), np.array([1e-4])], seam=[np.array([1.0, 3.0]), np.array([np.nan])],
+    )  # fmt: skip
 
 
 def test_tables_and_sections(tmp_path):
-    r = MethodResult("m", "random", success=[[True], [False]], depth=[1, 0], jump=[1e-3, 3e-3], trend=[1e-4, 1e-4])
+    r = _result()
     text = table([r])
-    assert "| m | random | 2 | 50% (9%-91%) | 2.00e-03" in text
+    header = text.splitlines()[0]
+    for column in ("SR (95% CI)", "J_jump (rad²) [95% CI]", "J_trend (rad²) [95% CI]", "seam ratio mean (median)",
+                   "J_jump > 0.05", "J_jump, successes"):  # fmt: skip
+        assert f"| {column} |" in header
+    # J_jump per handoff (0.001 + 0.003 + 0.08) / 3; bootstrap over the two episodes: 2e-3 to 8e-2;
+    # seam ratio 2 (median 2) over the handoffs where it is defined; 1 of 3 handoffs above 0.05;
+    # the successful episode's J_jump 2e-3
+    assert "| m | random | 2 | 50% (9%-91%) | 2.80e-02 [2.0e-03, 8.0e-02] | 1.00e-04 [1.0e-04, 1.0e-04] | " \
+           "2.00 (2.00) | 33.3% (1/3) | 2.00e-03 |" in text  # fmt: skip
     chains = table([r], chains=True)
-    assert "| m | random | 50% | 0% | 0% | 0% | 0% | 0.50" in chains
+    assert "| m | random | 50% | 0% | 0% | 0% | 0% | 0.50 [0.00, 1.00] | 2.80e-02" in chains
     assert "raised" not in text
     r.policy_errors = ["TypeError: bad call", "TypeError: bad call"]
     assert table([r]).endswith("\n\nm (k = random): 2 requests raised in the policy and were skipped (first: TypeError: bad call)")
@@ -110,6 +126,30 @@ def test_tables_and_sections(tmp_path):
     write_section(path, "panda:1", "second")
     content = path.read_text()
     assert "hand-written" in content and "second" in content and "first" not in content
+
+
+def test_the_comparison_under_a_table_pairs_the_first_row_with_the_others():
+    results = [_result("BICPO-VLA", 0.5), _result("host", success=((False,), (False,))), _result("same")]
+    text = comparison_table(results)
+    assert "Paired against BICPO-VLA (k = random), on the same 2 episodes" in text
+    # BICPO-VLA won the host's failed episode 0 (McNemar p = 1 on one discordant pair) at half the J_jump
+    assert "| host | +50% [+0%, +100%] | 1.000 (0, 1) | 0.50 [0.50, 0.50] | 1.00 [1.00, 1.00] |" in text
+    assert "| same | +0% [+0%, +0%] | 1.000 (0, 0) | 0.50 [0.50, 0.50] |" in text
+    rows = as_json(results)
+    assert "paired" not in rows[0]
+    assert rows[1]["paired"] == {
+        "reference": "BICPO-VLA", "episodes": 2, "success_difference": [0.5, 0.0, 1.0], "discordant": [0, 1],
+        "mcnemar_p": 1.0, "jump_ratio": [0.5, 0.5, 0.5], "trend_ratio": [1.0, 1.0, 1.0],
+    }  # fmt: skip
+    assert rows[1]["j_jump"] == pytest.approx([0.028, 0.002, 0.08])
+    assert rows[1]["successes"] == {"episodes": 0, "j_jump": None, "j_trend": None}  # no success: null
+    assert (rows[0]["catastrophic_handoffs"], rows[0]["handoffs"], rows[0]["seam_ratio_median"]) == (0, 3, 2.0)
+    other_episodes = _result("other")
+    other_episodes.seed = 1000
+    from bicpo_wbc.stats import StatsError
+
+    with pytest.raises(StatsError, match="episode seeds differ"):
+        comparison_table([results[0], other_episodes])
 
 
 @pytest.mark.parametrize(("folder", "override", "expected"), [("bicpo", None, 2), ("bicpo", 1, 1), ("rtc", 1, None)])
@@ -124,7 +164,8 @@ def test_a_methods_sampling_steps_replace_the_bicpo_bundles_own(monkeypatch, fol
     def fake_episode(scene, task, factory, *args, **kwargs):
         config = factory(scene, task, None).policy.config
         seen.append(getattr(config, "sampling_steps", None))
-        return SimpleNamespace(success=(True,), depth=1, jump=0.0, trend=0.0, log=SimpleNamespace(events=[]))
+        log = SimpleNamespace(events=[], handoffs=[], commands=[])
+        return SimpleNamespace(success=(True,), depth=1, jump=0.0, trend=0.0, log=log)
 
     monkeypatch.setattr(evaluate, "run_episode", fake_episode)
     method = evaluate.Method(folder, shipped_bundles("panda") / folder, sampling_steps=override)
@@ -149,16 +190,24 @@ def test_the_main_job_runs_on_the_shipped_panda_policies(tmp_path, capsys):
     finally:
         torch.set_num_threads(threads)
     out = capsys.readouterr().out
-    rows = [line.split(" | ")[0].lstrip("| ") for line in out.splitlines() if line.startswith("| ")][1:]
+    main_table = out.split("Paired against")[0]
+    rows = [line.split(" | ")[0].lstrip("| ") for line in main_table.splitlines() if line.startswith("| ")][1:]
     assert rows == ["BICPO-VLA", "BICPO-VLA without continuation stage", "flow matching, naive async", EXPERT_ROW]
     for row in rows:
         assert f"| {row} | 3,4,5 | 1 |" in out
+    for column in ("J_jump (rad²) [95% CI]", "seam ratio mean (median)", "J_jump > 0.05", "J_jump, successes"):
+        assert f"| {column} |" in out
+    assert "Paired against BICPO-VLA (k = 3,4,5), on the same 1 episodes" in out
+    for row in rows[1:]:
+        assert f"\n| {row} | " in out.split("Paired against")[1]
     assert f"| {EXPERT_ROW} | 3,4,5 | 1 | 100% " in out  # the upper bound solves the episode
     assert {p.name for p in tmp_path.iterdir()} >= {"results.md", "results.json", "handoffs.png"}
     entries = json.loads((tmp_path / "results.json").read_text())
     assert [e["kind"] for e in entries] == ["policy", "policy", "policy", "expert"]
     assert entries[-1]["method"] == EXPERT_ROW and entries[-1]["success_rate"] == 1.0
     assert entries[-1]["j_jump"][0] > 0 and entries[-1]["j_trend"][0] > 0
+    assert entries[-1]["seam_ratio_mean"] > 0 and entries[-1]["handoffs"] >= 1
+    assert [e.get("paired", {}).get("reference") for e in entries] == [None] + ["BICPO-VLA"] * 3
     with Image.open(tmp_path / "handoffs.png") as plot:
         assert plot.size[0] >= 1000 and plot.size[1] >= 500
 
@@ -245,3 +294,23 @@ def test_a_caption_writes_its_lines_in_their_bands_and_borders_a_handoff():
     ring = _ring(marked, top, 480, 360, BORDER)
     assert (ring == HANDOFF_COLOR).all() and (marked[top + BORDER : top + 360 - BORDER, BORDER:-BORDER] == 90).all()
     assert not (base == HANDOFF_COLOR).all(axis=2).any() and (marked[top + 360 :] == HANDOFF_COLOR).all(axis=2).any()
+
+
+def test_the_evaluation_runs_on_a_named_seed_set_the_test_set_by_default(capsys, monkeypatch, tmp_path):
+    import bicpo_wbc.evaluate as evaluate
+
+    with pytest.raises(SystemExit) as exit_:
+        evaluate.main(["--seeds", "val", "--tables", "1"])
+    assert exit_.value.code == 2 and "invalid choice: 'val'" in capsys.readouterr().err
+    seen = []
+    monkeypatch.setattr(evaluate, "evaluate_settings", lambda settings, **kwargs: seen.append(kwargs["seed"]) or [])
+    monkeypatch.setattr(evaluate, "plot_handoffs", lambda results, path, pairs: path)
+    monkeypatch.setattr(evaluate, "single_threaded", lambda: None)
+    for seeds in ("dev", "test"):
+        markdown = evaluate.run_table(1, "panda", tmp_path, episodes=3, seeds=seeds, figures=tmp_path)
+        assert f"--episodes 3 --seeds {seeds} --robot panda" in markdown
+        assert f"seeds ({evaluate.seed_set(seeds)}, 0..2)" in markdown
+    assert seen == [evaluate.SEED_SETS["dev"], evaluate.SEED_SETS["test"]]
+    evaluate.main(["--tables", "1", "--bundles", str(tmp_path), "--results", str(tmp_path / "RESULTS.md")])
+    assert seen[-1] == evaluate.SEED_SETS["test"]
+    assert "--seeds test" in (tmp_path / "RESULTS.md").read_text()

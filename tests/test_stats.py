@@ -168,6 +168,9 @@ def test_seams_of_a_stream_without_interior_motion():
     assert seam_ratios(np.zeros((10, 2)), [6], W).tolist() == [1.0]
     assert np.isnan(seam_ratios(np.zeros((3, 2)), [1, 2], W)).all()  # no interior step at all
     assert seam_ratios(np.zeros((3, 2)), np.zeros(0, dtype=int), W).shape == (0,)
+    assert step_costs(np.zeros((0, 2)), W).shape == (0,)
+    with pytest.raises(CostError, match="expected \\(T, 2\\)"):
+        step_costs(np.zeros((4, 3)), W)
 
 
 @pytest.mark.parametrize(
