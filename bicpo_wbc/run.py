@@ -31,7 +31,7 @@ import time  # noqa: E402
 from importlib import resources  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from bicpo_wbc.errors import BicpoError
+from bicpo_wbc.cli import non_negative_int, positive_int  # noqa: E402
 
 #: Policy kinds the main job runs, and the bundles of its comparison rows per kind.
 POLICIES = ("bicpo", "flow-matching", "rtc", "legato")
@@ -42,10 +42,6 @@ _ROWS = {
     "flow-matching": [],
 }
 _NAIVE = ("flow matching, naive async", "flow-matching")
-
-
-class UsageError(BicpoError, ValueError):
-    """A bad command-line value; printed as one line."""
 
 
 def available_robots() -> tuple[str, ...]:
@@ -67,15 +63,18 @@ def default_workers() -> int:
 
 
 def parse_delay(text: str) -> str:
-    """"4" (fixed k), "3,4,5" (k drawn from the set each request), or "wallclock"."""
+    """"4" (fixed k), "3,4,5" (k drawn from the set each request), or "wallclock"; an argparse
+    type (raises ArgumentTypeError)."""
     if text == "wallclock":
         return text
     try:
         values = [int(v) for v in text.split(",")]
     except ValueError:
-        raise UsageError(f"--delay {text!r}: expected an int, a comma-separated set of ints, or 'wallclock'") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected an int, a comma-separated set of ints, or 'wallclock'"
+        ) from None
     if not values or min(values) < 1:
-        raise UsageError(f"--delay {text!r}: delays must be >= 1")
+        raise argparse.ArgumentTypeError(f"{text!r}: delays must be >= 1")
     return ",".join(str(v) for v in values)
 
 
@@ -90,18 +89,20 @@ def _parser() -> argparse.ArgumentParser:
         description="Run BICPO-VLA (or a host policy) on a robot's task suite with inference delay and "
         "compare success rate and handoff costs.",
     )
-    parser.add_argument("--robot", default="panda", help=f"robot: {', '.join(available_robots())}")
-    parser.add_argument("--policy", default="bicpo", help=f"policy: {', '.join(POLICIES)} (default bicpo)")
+    parser.add_argument("--robot", default="panda", choices=available_robots(), help="robot (default panda)")
+    parser.add_argument("--policy", default="bicpo", choices=POLICIES, help="policy (default bicpo)")
     parser.add_argument(
-        "--delay", default="3,4,5", help="inference delay k in control cycles: an int, a set '3,4,5' (default), or 'wallclock'"
-    )
-    parser.add_argument("--episodes", default="10", help="episodes per method (default 10)")
+        "--delay", default="3,4,5", type=parse_delay,
+        help="inference delay k in control cycles: an int, a set '3,4,5' (default), or 'wallclock'",
+    )  # fmt: skip
+    parser.add_argument("--episodes", default=10, type=positive_int, help="episodes per method (default 10)")
     parser.add_argument(
-        "--seed", default="0", help="seed of the episode set (default 0: the dev set of bicpo_wbc.evaluate.SEED_SETS)"
-    )
+        "--seed", default=0, type=non_negative_int,
+        help="seed of the episode set (default 0: the dev set of bicpo_wbc.evaluate.SEED_SETS)",
+    )  # fmt: skip
     parser.add_argument("--out", default="bicpo_run", help="output folder (default ./bicpo_run)")
     parser.add_argument(
-        "--workers", default=str(default_workers()),
+        "--workers", default=default_workers(), type=positive_int,
         help="processes that run the episodes, torch on one thread each; the numbers do not depend on it "
         f"(default {default_workers()} now: 2 where a second core is free, else 1)",
     )  # fmt: skip
@@ -115,34 +116,16 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _int(name: str, text: str, minimum: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise UsageError(f"--{name} {text!r}: expected an integer") from None
-    if value < minimum:
-        raise UsageError(f"--{name} {value}: must be >= {minimum}")
-    return value
-
-
 def main(argv: list[str] | None = None) -> int:
+    """Run the main job; a bad value exits with argparse's usage line and status 2."""
     args = _parser().parse_args(argv)
-    try:
-        if args.robot not in available_robots():
-            raise UsageError(f"--robot {args.robot!r}: available robots: {', '.join(available_robots())}")
-        if args.policy not in POLICIES:
-            raise UsageError(f"--policy {args.policy!r}: expected one of {', '.join(POLICIES)}")
-        delay = parse_delay(args.delay)
-        episodes = _int("episodes", args.episodes, 1)
-        seed = _int("seed", args.seed, 0)
-        workers = _int("workers", args.workers, 1)
-    except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     from bicpo_wbc.train.bundle import BundleError
 
     try:
-        return _run(args.robot, args.policy, delay, episodes, seed, Path(args.out), args.render, args.train, workers)
+        return _run(
+            args.robot, args.policy, args.delay, args.episodes, args.seed, Path(args.out), args.render, args.train,
+            args.workers,
+        )  # fmt: skip
     except BundleError as exc:  # a missing, corrupt or mismatched checkpoint
         print(f"error: {exc}", file=sys.stderr)
         return 1

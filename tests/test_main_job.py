@@ -17,20 +17,22 @@ def _run(*args):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--robot", "ur5"], "--robot 'ur5': available robots: aloha, panda"),
-        (["--policy", "act"], "--policy 'act': expected one of bicpo, flow-matching, rtc, legato"),
-        (["--delay", "soon"], "--delay 'soon': expected an int, a comma-separated set of ints, or 'wallclock'"),
-        (["--delay", "0"], "--delay '0': delays must be >= 1"),
-        (["--episodes", "-3"], "--episodes -3: must be >= 1"),
-        (["--seed", "x"], "--seed 'x': expected an integer"),
-        (["--workers", "0"], "--workers 0: must be >= 1"),
-        (["--workers", "2.5"], "--workers '2.5': expected an integer"),
+        (["--robot", "ur5"], "argument --robot: invalid choice: 'ur5'"),
+        (["--policy", "act"], "argument --policy: invalid choice: 'act'"),
+        (["--delay", "soon"], "argument --delay: 'soon': expected an int, a comma-separated set of ints, or 'wallclock'"),
+        (["--delay", "0"], "argument --delay: '0': delays must be >= 1"),
+        (["--episodes", "-3"], "argument --episodes: '-3': expected an integer >= 1"),
+        (["--seed", "x"], "argument --seed: 'x': expected an integer >= 0"),
+        (["--workers", "0"], "argument --workers: '0': expected an integer >= 1"),
+        (["--workers", "2.5"], "argument --workers: '2.5': expected an integer >= 1"),
     ],
 )
-def test_bad_values_give_one_line_and_a_nonzero_exit(args, message):
+def test_bad_values_give_argparses_usage_line_and_exit_2(args, message):
     done = _run(*args)
     assert done.returncode == 2
-    assert done.stderr.strip() == f"error: {message}"
+    usage, error = done.stderr.strip().splitlines()[0], done.stderr.strip().splitlines()[-1]
+    assert usage.startswith("usage: python -m bicpo_wbc.run")
+    assert error.startswith(f"python -m bicpo_wbc.run: error: {message}")
     assert "Traceback" not in done.stderr
 
 
@@ -47,7 +49,7 @@ def test_the_command_line_loads_no_heavy_module_before_the_run():
         "import sys\n"
         "import bicpo_wbc.run as run\n"
         "run._parser().format_help()\n"
-        "assert run.main(['--robot', 'ur5']) == 2\n"
+        "try:\n    run.main(['--robot', 'ur5'])\nexcept SystemExit as exit_:\n    assert exit_.code == 2\n"
         f"print(sorted(m for m in {heavy!r} if m in sys.modules))"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
