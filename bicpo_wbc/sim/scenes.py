@@ -236,7 +236,6 @@ class Scene:
         grippers: the robot's grippers.
         table: the table box (the geom `TABLE_GEOM`); pass it to `ChunkIK` so that the IK checks
             this table.
-        table_height: z of the table top, m.
         layout: how `reset` lays the objects out.
         workspace: (x_min, x_max, y_min, y_max) where instructions may take objects, m.
         cameras: names of the model's cameras.
@@ -262,7 +261,6 @@ class Scene:
         self.data = mujoco.MjData(self.model)
         self.servo = MujocoServo(robot, self.model, self.data)
         self.table = table
-        self.table_height = table.top
         self.layout = layout
         self.workspace = tuple(float(w) for w in workspace)
         self.objects = tuple(self._compile_object(o) for o in objects)
@@ -408,6 +406,11 @@ class Scene:
         involved = np.isin(pairs, self._object_bodies).any(axis=1)
         depths = -self.data.contact.dist[:n][involved]
         return float(max(depths.max(initial=0.0), 0.0))
+
+    @property
+    def table_height(self) -> float:
+        """z of the table top, m."""
+        return self.table.top
 
     def robot_penetration(self) -> tuple[float, tuple[str, str] | None]:
         """The deepest penetration, m (>= 0), of the current contacts between the robot and itself
