@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.data import Episode, generate_episodes
 from bicpo_wbc.episodes import EXPERT_SECONDS, run_episode
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.executor import ChunkRequest, RandomDelay
 from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
 from bicpo_wbc.sim import make_scene, sample_task

@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.data import Episode
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.executor import (
     AsyncExecutor,
     ChunkMapper,

@@ -46,10 +46,10 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
-from bicpo_wbc.errors import BicpoError
 from bicpo_wbc import stats
 from bicpo_wbc.costs import seam_ratios
 from bicpo_wbc.episodes import EpisodeResult, SourceFactory, expert_factory, run_episode
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.executor import ChunkMapper, DelaySchedule, FixedDelay, RandomDelay
 from bicpo_wbc.merging import MERGES, Merge
 from bicpo_wbc.policy_source import bundle_source, policy_ik_config

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from policies.errors import PolicyError
 from policies.base import PolicyBatch
+from policies.errors import PolicyError
 
 
 class ContextError(PolicyError, ValueError):

@@ -22,9 +22,9 @@ from typing import Callable, Literal
 import torch
 from torch import nn
 
-from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.context import Block, Context, ContextEncoder
+from policies.errors import PolicyError
 
 # pi0's flow-matching timestep distribution (Black et al. 2024, "pi0: A Vision-Language-Action
 # Flow Model for General Robot Control"): Beta(1.5, 1) weights the noisy end, s = 0.999 keeps the

@@ -36,9 +36,9 @@ from typing import Any, Callable
 
 import torch
 
-from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.context import Context
+from policies.errors import PolicyError
 from policies.flow_matching import (
     FlowMatchingConfig,
     VelocityNetwork,

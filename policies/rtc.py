@@ -41,9 +41,9 @@ from typing import Callable, Literal
 
 import torch
 
-from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.context import Context
+from policies.errors import PolicyError
 from policies.flow_matching import FlowMatchingPolicy, check_chunk, euler_sample
 
 

@@ -38,8 +38,8 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
+from policies.errors import PolicyError
 
 CHECKPOINT_FORMAT = "bicpo-wbc-checkpoint-1"
 

@@ -36,8 +36,8 @@ from typing import Literal
 import numpy as np
 import torch
 
-from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.data import Dataset
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.rollout import HandoffRollout
 from bicpo_wbc.train.referents import named_objects
 from controllers.ik import ARM_DIM, task_space_chunk, task_space_layout

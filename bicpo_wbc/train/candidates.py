@@ -29,8 +29,8 @@ import numpy as np
 import safetensors.numpy
 import torch
 
-from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.costs import continuation_costs, prefer
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.executor import AsyncExecutor, ChunkRequest, RandomDelay
 from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
 from bicpo_wbc.sim import make_scene, sample_task

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from policies.errors import PolicyError
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.bicpo_vla.behavior import BehaviorMemory, HistoryEncoder, InstructionRouter, PriorDecoder, VisualSelector
 from policies.bicpo_vla.config import BicpoConfig
@@ -29,6 +28,7 @@ from policies.bicpo_vla.generator import BicpoCondition, FlowTerms, OrderedGener
 from policies.bicpo_vla.handoff import HandoffProjector
 from policies.bicpo_vla.haar import HaarTransform, TimeSplit
 from policies.encoders import ImageTokenizer, LanguageEncoder, ObjectTokenizer, masked_mean
+from policies.errors import PolicyError
 
 
 class PolicyInputError(PolicyError, ValueError):
