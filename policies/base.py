@@ -66,7 +66,7 @@ class PolicyBatch:
 class ChunkPolicy(nn.Module, abc.ABC):
     """A flow policy that generates action chunks (B, H, d_a).
 
-    Subclasses keep a frozen config dataclass in `self.config` and implement the four methods.
+    Subclasses keep a frozen config dataclass in `self.config` and implement the five methods.
     """
 
     config: Any
@@ -93,3 +93,9 @@ class ChunkPolicy(nn.Module, abc.ABC):
     @abc.abstractmethod
     def loss(self, batch: PolicyBatch, *, generator: torch.Generator | None = None) -> torch.Tensor:
         """The scalar training loss on a batch with `target` set."""
+
+    @abc.abstractmethod
+    def sampling_times(self) -> tuple[float, ...]:
+        """The flow times tau in (0, 1] at which `sample` evaluates its velocity, tau = 1 first:
+        the points of the path where the sampler reads the network, so where a preference
+        stage must score energies to move what the sampler produces."""

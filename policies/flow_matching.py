@@ -247,3 +247,7 @@ class FlowMatchingPolicy(ChunkPolicy):
         noise = draw_noise(tuple(batch.target.shape), like=batch.target, generator=generator)
         return self.energy(condition, batch.target, tau, noise).mean()
 
+    def sampling_times(self) -> tuple[float, ...]:
+        """The config.euler_steps flow times of `sample`, tau = 1 first (euler_taus)."""
+        return tuple(euler_taus(self.config.euler_steps))
+

@@ -45,6 +45,7 @@ from policies.flow_matching import (
     check_chunk,
     draw_noise,
     euler_sample,
+    euler_taus,
     flow_path,
     make_context_encoder,
     sample_tau,
@@ -213,3 +214,7 @@ class LegatoPolicy(ChunkPolicy):
         tau = sample_tau(self.config.flow.tau_schedule, B, generator=generator, device=device)
         noise = draw_noise(tuple(batch.target.shape), like=batch.target, generator=generator)
         return self.energy(condition, batch.target, tau, noise).mean()
+
+    def sampling_times(self) -> tuple[float, ...]:
+        """The config.flow.euler_steps flow times of `sample`, tau = 1 first (euler_taus)."""
+        return tuple(euler_taus(self.config.flow.euler_steps))

@@ -204,3 +204,7 @@ class RTCSampler(ChunkPolicy):
     def loss(self, batch: PolicyBatch, *, generator: torch.Generator | None = None) -> torch.Tensor:
         """The host's training loss."""
         return self.host.loss(batch, generator=generator)
+
+    def sampling_times(self) -> tuple[float, ...]:
+        """The host's flow times: the guided sampler steps on the host's Euler grid."""
+        return self.host.sampling_times()

@@ -29,6 +29,7 @@ from policies.bicpo_vla.handoff import HandoffProjector
 from policies.bicpo_vla.haar import HaarTransform, TimeSplit
 from policies.encoders import ImageTokenizer, LanguageEncoder, ObjectTokenizer, masked_mean
 from policies.errors import PolicyError
+from policies.flow_matching import euler_taus
 
 
 class PolicyInputError(PolicyError, ValueError):
@@ -269,6 +270,11 @@ class BicpoVLA(ChunkPolicy):
     def loss(self, batch: PolicyBatch, *, generator: torch.Generator | None = None) -> torch.Tensor:
         """L_struct + lambda_prior * prior loss (scalar)."""
         return self.losses(batch, generator=generator).total
+
+    def sampling_times(self) -> tuple[float, ...]:
+        """The config.sampling_steps flow times of `sample`, tau = 1 first: both stages are read
+        at each (eq:coarse_stage, eq:detail_stage)."""
+        return tuple(euler_taus(self.config.sampling_steps))
 
     def semantic_parameters(self) -> list[nn.Parameter]:
         """Encoders, W_l, router, history encoder, memory, prior decoder (frozen during DPO)."""
