@@ -66,8 +66,10 @@ EXPERT_HORIZON = 8
 #: The named episode sets: episode i of a set is seeded (seed, i) (`_run_job`), so sets with
 #: different seeds share no episode. "dev" is for every choice (hyperparameters, sampling steps,
 #: beta, learning rates; every choice made before these sets existed was made on seed 0),
-#: "test" only for the reported tables.
-SEED_SETS = {"dev": 0, "test": 1000}
+#: "test" only for the reported tables, "preference" for the requests a preference stage
+#: learns from (`bicpo_wbc.pipeline.preference_data`), "held-out" for the requests that
+#: measure it offline (`bicpo_wbc.offline`).
+SEED_SETS = {"dev": 0, "test": 1000, "preference": 2000, "held-out": 3000}
 #: A handoff with J_jump above this (rad^2) is catastrophic: the robot feels it.
 CATASTROPHIC_JUMP = 0.05
 

@@ -98,7 +98,9 @@ class PipelineConfig:
         host_steps, host_lr: imitation budget of the flow-matching host and of Legato (with the
             main budget's proprio features and history dropout).
         batch_size, size: shared by every imitation run.
-        dpo_episodes: episodes of 160 cycles whose requests each preference stage records.
+        dpo_episodes: full-length episodes whose requests each preference stage records, from
+            the episode set "preference" (`bicpo_wbc.evaluate.SEED_SETS`, disjoint from dev
+            and test), each a scene of its own.
         dpo_steps: optimizer steps of every DPO and SFT run.
         workers: processes that record demonstrations.
         corrections: correction episodes (`bicpo_wbc.corrections`) per round, added to the
@@ -126,8 +128,8 @@ class PipelineConfig:
     host_lr: float = 1e-3
     batch_size: int = 64
     size: ModelSize = ModelSize()
-    dpo_episodes: int = 12
-    dpo_steps: int = 150
+    dpo_episodes: int = 220
+    dpo_steps: int = 600
     workers: int = 2
     corrections: int = 720
     max_takeover: tuple[int, ...] = (15, 30, 40)
@@ -135,7 +137,7 @@ class PipelineConfig:
     legato: bool = True
     ablations: bool = True
     ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4, proprio="position_velocity")
-    candidates: CandidateConfig = CandidateConfig()
+    candidates: CandidateConfig = CandidateConfig(candidates=8, pairs_per_request=3)
     dpo_beta_scale: float = 1.0
 
 
@@ -238,23 +240,12 @@ def preference_stage(
     `sft_out` (None: no SFT). A report (request and pair counts, what the ranking dropped) goes
     to `<dpo_out>-dpo.json`; with no pair there is nothing to learn and no bundle is written.
     Returns the report."""
-    from bicpo_wbc.policy_source import policy_ik_config
     from bicpo_wbc.sim.observations import MAX_OBJECTS
     from bicpo_wbc.train.batches import build_pairs
-    from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer, build_preference_pairs, record_requests
     from bicpo_wbc.train.dpo import DPOConfig, train_dpo, train_sft
-    from controllers.ik import ChunkIK
 
     bundle = load_bundle(reference, robot=robot)
-    if (work / "pairs" / "meta.json").is_file():
-        requests, pairs = RequestBuffer.load(work / "requests"), PreferencePairs.load(work / "pairs")
-    else:
-        requests = record_requests(bundle, episodes=config.dpo_episodes, cycles=160, seed=seed)
-        ik = ChunkIK(robots.load_robot(robot), policy_ik_config(robot))
-        ranking = dataclasses.replace(config.candidates, seed=seed)
-        pairs = build_preference_pairs(bundle.policy, requests, ik, bundle.normalizer, ranking)
-        requests.save(work / "requests")
-        pairs.save(work / "pairs")
+    requests, pairs = preference_data(bundle, work, episodes=config.dpo_episodes, seed=seed, candidates=config.candidates)
     report = {"reference": reference.name, "requests": len(requests), "pairs": len(pairs), "ranking": pairs.meta}
     dpo_out.parent.mkdir(parents=True, exist_ok=True)
     (dpo_out.parent / f"{dpo_out.name}-dpo.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
@@ -265,17 +256,56 @@ def preference_stage(
     replay = build_pairs(load_dataset(data), robots.load_robot(robot), bundle.tokenizer, bundle.normalizer,
                          bundle.layout, n_objects=MAX_OBJECTS)  # fmt: skip
     energy = float(np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy])))
-    # The hosts integrate the whole path; BICPO-VLA is preferred at tau = 1, where its first step
-    # reads the expert (DPOConfig.tau_range). In two sampling steps it also reads it at 1/2, but
-    # preferring over (1/2, 1) cost 10 of 60 successes against (1, 1) on the same pairs (docs/RESULTS.md).
-    tau_range = (1.0, 1.0) if bundle.kind == "bicpo" else (0.0, 1.0)
-    beta = config.dpo_beta_scale / max(energy, 1e-3)
-    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=beta, tau_range=tau_range, progress=False)
+    beta = config.dpo_beta_scale / max(energy, 1e-6)  # energies at the sampler's own flow times
+    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=beta, progress=False)
     save_derived(dpo_out, bundle, train_dpo(bundle.policy, pairs, requests, replay, dpo))
     if sft_out is not None:
         fresh = load_bundle(reference, robot=robot)
         save_derived(sft_out, fresh, train_sft(fresh.policy, pairs, requests, replay, dpo))
     return report
+
+
+#: Episodes recorded (and their candidates ranked) per saved part of a preference data set.
+PREFERENCE_PART = 20
+
+
+def preference_data(bundle, work: Path, *, episodes: int, seed: int, candidates: CandidateConfig):
+    """The requests and same-condition preference pairs of a reference bundle, recorded in parts
+    of PREFERENCE_PART episodes under `work/part-XXXX/` (requests and pairs each), so that an
+    interrupted stage resumes at its first missing part; returns their concatenation.
+
+    Episode e is the full-length run of the evaluation's episode e of the set "preference"
+    plus `seed` (`record_requests`, `bicpo_wbc.evaluate.SEED_SETS`); the candidate noise of the
+    part starting at episode e is seeded (seed, e).
+    """
+    from bicpo_wbc.evaluate import POLICY_SECONDS, seed_set
+    from bicpo_wbc.policy_source import policy_ik_config
+    from bicpo_wbc.train.candidates import (
+        PreferencePairs,
+        RequestBuffer,
+        build_preference_pairs,
+        join_parts,
+        record_requests,
+    )
+    from controllers.ik import ChunkIK
+
+    robot = robots.load_robot(bundle.robot)
+    ik = ChunkIK(robot, policy_ik_config(bundle.robot))
+    parts = []
+    for first in range(0, episodes, PREFERENCE_PART):
+        part = work / f"part-{first:04d}"
+        if (part / "pairs" / "meta.json").is_file():
+            requests, pairs = RequestBuffer.load(part / "requests"), PreferencePairs.load(part / "pairs")
+        else:
+            count = min(PREFERENCE_PART, episodes - first)
+            requests = record_requests(bundle, episodes=count, max_seconds=POLICY_SECONDS[bundle.robot],
+                                       seed=seed_set("preference") + seed, first=first)  # fmt: skip
+            ranking = dataclasses.replace(candidates, seed=int(np.random.SeedSequence([seed, first]).generate_state(1)[0]))
+            pairs = build_preference_pairs(bundle.policy, requests, ik, bundle.normalizer, ranking)
+            requests.save(part / "requests")
+            pairs.save(part / "pairs")
+        parts.append((requests, pairs))
+    return join_parts(parts)
 
 
 def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, config: PipelineConfig) -> None:

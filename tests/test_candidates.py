@@ -114,11 +114,13 @@ def test_candidates_are_seeded_and_their_energies_recompute(setup):
     with torch.no_grad():
         condition = policy.condition(requests.batch(np.array([r])))
         chunk = policy.sample(condition, noise=seeded_noise(int(candidates.seeds[r, j]), H, d_a)[None])
-        tau, noise = energy_draws(candidates.config.seed, r, candidates.config.energy_draws, H, d_a)
+        taus = policy.sampling_times()
+        tau, noise = energy_draws(candidates.config.seed, r, candidates.config.energy_draws, H, d_a, taus)
         energy = torch.stack([policy.energy(condition, chunk, t[None], e[None]) for t, e in zip(tau, noise)]).mean()
     np.testing.assert_allclose(chunk[0].numpy(), candidates.chunks[r, j], atol=1e-5)
     np.testing.assert_allclose(energy.item(), candidates.energies[r, j], rtol=1e-5)
     assert not np.allclose(candidates.chunks[r, 0], candidates.chunks[r, 1])  # different noise, one condition
+    assert candidates.energy_taus == policy.sampling_times() and sorted(tau.tolist()) == sorted(taus * 2)
 
 
 def test_invalid_candidates_are_dropped(setup, ik):
@@ -233,11 +235,13 @@ def test_record_requests_runs_a_bundle_on_the_task_suite(panda, tokenizer):
     policy = make_policy("bicpo", panda, layout, tokenizer, TINY)
     bundle = Bundle(robot="panda", kind="bicpo", policy=policy, tokenizer=tokenizer,
                     normalizer=tight_normalizer(panda), layout=layout, handoff_active=True)  # fmt: skip
-    buffer = record_requests(bundle, episodes=2, cycles=2 * layout.stride, seed=4)
-    assert buffer.episode.tolist() == [0, 0, 1, 1] and buffer.cycle.tolist() == [0, 8, 0, 8]
+    seconds = 2 * layout.stride * panda.spec.control_period  # two requests, if the task does not succeed first
+    buffer = record_requests(bundle, episodes=2, max_seconds=seconds, seed=4, first=3)
+    assert buffer.episode.tolist() == [3, 3, 4, 4] and buffer.cycle.tolist() == [0, 8, 0, 8]
     assert set(buffer.delay.tolist()) <= {3, 4, 5} and buffer.alignment == "handoff"
-    again = record_requests(bundle, episodes=2, cycles=2 * layout.stride, seed=4)
-    np.testing.assert_array_equal(again.handoff_q, buffer.handoff_q)
-    np.testing.assert_array_equal(again.visual, buffer.visual)
+    again = record_requests(bundle, episodes=1, max_seconds=seconds, seed=4, first=4)  # episode 4 alone: the same
+    np.testing.assert_array_equal(again.handoff_q, buffer.handoff_q[2:])
+    np.testing.assert_array_equal(again.visual, buffer.visual[2:])
+    assert not np.array_equal(buffer.visual[0], buffer.visual[2])  # another scene
     with pytest.raises(CandidateError, match="delays \\(1, 3\\)"):
-        record_requests(bundle, episodes=1, cycles=8, delays=(1, 3))
+        record_requests(bundle, episodes=1, max_seconds=seconds, delays=(1, 3))

@@ -30,6 +30,7 @@ from bicpo_wbc.train.dpo import (
     frozen_reference,
     mean_energy,
     pair_batch,
+    support_weight,
     train_dpo,
     train_sft,
 )
@@ -121,6 +122,9 @@ class QuadraticPolicy(ChunkPolicy):
 
     def loss(self, batch, *, generator=None):
         return self.w.pow(2).sum()
+
+    def sampling_times(self):
+        return (1.0,)
 
 
 def test_the_loss_equals_a_hand_computed_value():
@@ -230,7 +234,8 @@ def test_a_short_dpo_run_raises_the_preferred_relative_likelihood(kind, panda_to
     requests = random_requests(panda_tokenizer[1].vocab_size)
     pairs = random_pairs(requests, P=8)
     assert np.all(evaluate_delta(policy, reference, pairs, requests) == 0)
-    config = DPOConfig(steps=40, batch_size=8, lr=2e-3, progress=False)
+    # far-apart random pairs: a light support term, so that the preference shows in 40 steps
+    config = DPOConfig(steps=40, batch_size=8, lr=2e-3, lambda_plus=1.0, progress=False)
     train_dpo(policy, pairs, requests, replay_pairs(requests), config)
     delta = evaluate_delta(policy, reference, pairs, requests, seed=5)
     assert np.all(delta > 0), delta
@@ -238,7 +243,7 @@ def test_a_short_dpo_run_raises_the_preferred_relative_likelihood(kind, panda_to
 
 def _preferred_energy(policy, pairs, requests):
     batch = pair_batch(pairs, requests, np.arange(len(pairs)))
-    draws = draw_energy_samples(16, batch.preferred, torch.Generator().manual_seed(9))
+    draws = draw_energy_samples(16, batch.preferred, torch.Generator().manual_seed(9), policy.sampling_times())
     with torch.no_grad():
         return mean_energy(policy, policy.condition(batch.requests), batch.preferred, draws).mean().item()
 
@@ -263,7 +268,7 @@ def test_recorded_requests_pairs_dpo_and_a_bundle_fit_together(panda_tokenizer, 
     layout = PairLayout()
     bundle = Bundle(robot="panda", kind="bicpo", policy=policy, tokenizer=tokenizer, normalizer=normalizer,
                     layout=layout, handoff_active=True)  # fmt: skip
-    requests = record_requests(bundle, episodes=2, cycles=2 * layout.stride, seed=0)
+    requests = record_requests(bundle, episodes=1, max_seconds=2 * layout.stride * robot.spec.control_period, seed=0)
     pairs = build_preference_pairs(policy, requests, ChunkIK(robot), normalizer, CandidateConfig(margin=1e-6))
     assert len(pairs) > 0
     config = DPOConfig(steps=2, batch_size=4, progress=False)
@@ -274,10 +279,56 @@ def test_recorded_requests_pairs_dpo_and_a_bundle_fit_together(panda_tokenizer, 
     assert all(torch.equal(a, b) for a, b in zip(policy.state_dict().values(), loaded.policy.state_dict().values()))
 
 
-def test_energy_draws_keep_to_the_flow_times_asked_for():
+def test_energy_draws_cover_the_flow_times_asked_for_evenly():
     like = torch.zeros(5, 16, 10)
-    draws = draw_energy_samples(64, like, torch.Generator().manual_seed(0), tau_range=(0.8, 1.0))
-    assert draws.tau.shape == (64, 5) and draws.tau.min() >= 0.8 and draws.tau.max() <= 1.0
-    assert torch.all(draw_energy_samples(3, like, torch.Generator().manual_seed(0), tau_range=(1.0, 1.0)).tau == 1.0)
-    with pytest.raises(DPOError, match="tau_range"):
-        DPOConfig(tau_range=(0.5, 0.2))
+    draws = draw_energy_samples(4, like, torch.Generator().manual_seed(0), (1.0, 0.5))
+    assert draws.tau.shape == (4, 5) and draws.noise.shape == (4, 5, 16, 10)
+    for row in draws.tau.T.tolist():  # each row: both times, twice each
+        assert sorted(row) == [0.5, 0.5, 1.0, 1.0]
+    ten = draw_energy_samples(3, like, torch.Generator().manual_seed(1), tuple(1.0 - i / 10 for i in range(10)))
+    assert {round(t, 6) for t in ten.tau.flatten().tolist()} <= {round(1.0 - i / 10, 6) for i in range(10)}
+    assert all(len(set(row)) == 3 for row in ten.tau.T.tolist())  # three different times per row
+    with pytest.raises(DPOError, match="taus"):
+        DPOConfig(taus=(0.5, 1.2))
+    with pytest.raises(DPOError, match="taus"):
+        DPOConfig(taus=())
+
+
+@pytest.mark.parametrize("kind", ["bicpo", "flow-matching", "rtc", "legato"])
+def test_each_policy_names_the_flow_times_its_sampler_visits(kind, panda_tokenizer):
+    policy = tiny_policy(kind, panda_tokenizer)
+    seen = []  # the flow times the networks are read at, in order
+    if kind == "bicpo":
+        prepare = policy.generator.expert.prepare
+        policy.generator.expert.prepare = lambda tau, *args: seen.append(tau[0].item()) or prepare(tau, *args)
+    else:
+        network = policy.host.network if kind == "rtc" else policy.network
+        network.register_forward_pre_hook(lambda module, args: seen.append(args[1][0].item()))
+    requests = random_requests(panda_tokenizer[1].vocab_size, R=2)
+    policy.sample(policy.condition(requests.batch(np.arange(2))), generator=torch.Generator().manual_seed(0))
+    visited = [t for i, t in enumerate(seen) if i == 0 or t != seen[i - 1]]
+    assert list(policy.sampling_times()) == pytest.approx(visited) and policy.sampling_times()[0] == 1.0
+
+
+def test_dpo_refuses_pairs_whose_energies_were_scored_at_other_times(panda_tokenizer):
+    policy = tiny_policy("bicpo", panda_tokenizer)
+    requests = random_requests(panda_tokenizer[1].vocab_size)
+    pairs = random_pairs(requests)
+    pairs = dataclasses.replace(pairs, meta={"energy_taus": [1.0]})  # a beta from tau = 1 energies alone
+    assert policy.sampling_times() == (1.0, 0.5)
+    with pytest.raises(DPOError, match="scored at tau"):
+        train_dpo(policy, pairs, requests, None, DPOConfig(steps=1, lambda_replay=0.0, progress=False))
+    train_dpo(policy, pairs, requests, None, DPOConfig(steps=1, taus=(1.0,), lambda_replay=0.0, progress=False))
+
+
+def test_the_default_support_weight_is_the_preference_pull_on_the_preferred_energy(panda_tokenizer):
+    policy = tiny_policy("bicpo", panda_tokenizer)
+    requests = random_requests(panda_tokenizer[1].vocab_size)
+    pairs = random_pairs(requests, P=8)
+    terms = []
+    config = DPOConfig(steps=1, beta=7.0, lambda_replay=0.0, progress=False)
+    train_dpo(policy, pairs, requests, None, config, on_step=lambda step, t: terms.append(t))
+    (t,) = terms
+    weight = (t.total - t.preference).item() / t.preferred_energy.item()
+    assert weight == pytest.approx(np.mean(pairs.confidence) * 7.0 / 2, rel=1e-5)
+    assert support_weight(pairs.confidence, 7.0) == pytest.approx(np.mean(pairs.confidence) * 3.5)

@@ -62,9 +62,10 @@ def test_the_preference_stage_writes_dpo_and_sft_from_the_same_pairs(kind, demos
     work, dpo, sft = tmp_path / "work", tmp_path / "dpo", tmp_path / "sft"
     report = preference_stage("panda", reference, demos, work, dpo, sft, seed=0, config=config)
 
-    assert report["pairs"] > 0 and report["requests"] == 20  # 160 cycles, a request every 8
+    assert report["pairs"] > 0 and report["requests"] == 50  # a failing run: 20 s of 50 ms cycles, a request every 8
     assert json.loads((tmp_path / "dpo-dpo.json").read_text())["pairs"] == report["pairs"]
-    pairs, requests = PreferencePairs.load(work / "pairs"), RequestBuffer.load(work / "requests")
+    part = work / "part-0000"
+    pairs, requests = PreferencePairs.load(part / "pairs"), RequestBuffer.load(part / "requests")
     assert len(pairs) == report["pairs"] and len(requests) == report["requests"]
     assert np.all(pairs.preferred_cost < pairs.rejected_cost)
 
@@ -92,12 +93,29 @@ def test_the_preference_stage_sets_beta_from_its_pairs_mean_energy(demos, tmp_pa
     config = PipelineConfig(dpo_episodes=1, dpo_steps=3, candidates=CandidateConfig(margin=1e-6), dpo_beta_scale=2.5)
     preference_stage("panda", reference, demos, tmp_path / "work", tmp_path / "dpo", None, seed=0, config=config)
 
-    pairs = PreferencePairs.load(tmp_path / "work" / "pairs")
+    pairs = PreferencePairs.load(tmp_path / "work" / "part-0000" / "pairs")
     energy = np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy]))
     assert len(seen) == 1 and seen[0].beta == pytest.approx(2.5 / energy, rel=1e-9)
-    # BICPO-VLA is preferred at tau = 1 also in its two sampling steps (tau = 1 and 1/2)
+    # the energies beta comes from were scored where BICPO-VLA's two sampling steps read it, where DPO scores too
     assert load_bundle(reference, robot="panda").policy.config.sampling_steps == 2
-    assert seen[0].tau_range == (1.0, 1.0)
+    assert pairs.meta["energy_taus"] == [1.0, 0.5] and seen[0].taus is None and seen[0].lambda_plus is None
+
+
+def test_preference_data_resumes_from_its_saved_parts(tmp_path, monkeypatch):
+    bundle = load_bundle(_reference("bicpo", tmp_path / "reference"), robot="panda")
+    monkeypatch.setattr(pipeline, "PREFERENCE_PART", 1)
+    candidates = CandidateConfig(margin=1e-6)
+    requests, pairs = pipeline.preference_data(bundle, tmp_path / "work", episodes=2, seed=0, candidates=candidates)
+    assert sorted(p.name for p in (tmp_path / "work").iterdir()) == ["part-0000", "part-0001"]
+    assert set(requests.episode.tolist()) == {0, 1} and len(pairs) > 0
+    assert pairs.request.max() < len(requests) and (requests.episode[pairs.request] == 1).any()  # rows shifted
+    from bicpo_wbc.train import candidates as candidates_module
+
+    monkeypatch.setattr(candidates_module, "record_requests", None)  # nothing is recorded again
+    again_requests, again = pipeline.preference_data(bundle, tmp_path / "work", episodes=2, seed=0,
+                                                     candidates=candidates)  # fmt: skip
+    np.testing.assert_array_equal(again.request, pairs.request)
+    np.testing.assert_array_equal(again_requests.handoff_q, requests.handoff_q)
 
 
 def test_a_derived_bundle_keeps_everything_but_the_weights(tmp_path):

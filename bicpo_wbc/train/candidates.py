@@ -7,7 +7,9 @@
        record_requests runs a bundle that way on its task suite.
     2. sample_candidates draws N chunks per request under the request's one condition chi_{r,k}
        from N seeded noises, and their frozen reference energies, each the mean of
-       `energy_draws` native energies at (tau, noise) draws shared by the request's candidates.
+       `energy_draws` native energies at (tau, noise) draws shared by the request's candidates,
+       tau on the flow times the policy's sampler visits (`ChunkPolicy.sampling_times`), the
+       times DPO scores energies at (bicpo_wbc.train.dpo).
     3. rank_candidates de-normalizes each chunk, maps it through ChunkIK from q_{r+k}, drops the
        invalid ones, drops pairs whose reference energies differ too much, ranks the rest by
        J_cont in joint space and keeps pairs above the margin, with confidence q from the
@@ -31,7 +33,8 @@ import torch
 
 from bicpo_wbc.costs import continuation_costs, prefer
 from bicpo_wbc.errors import BicpoError
-from bicpo_wbc.executor import AsyncExecutor, ChunkRequest, RandomDelay
+from bicpo_wbc.episodes import run_episode
+from bicpo_wbc.executor import ChunkRequest, RandomDelay
 from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
 from bicpo_wbc.sim import make_scene, sample_task
 from bicpo_wbc.train.batches import INPUT_FIELDS, Normalizer
@@ -210,6 +213,11 @@ class RecordingSource(PolicySource):
         self._rows.append(row)
         return batch
 
+    @property
+    def recorded(self) -> int:
+        """Requests recorded so far."""
+        return len(self._rows)
+
     def buffer(self) -> RequestBuffer:
         """The recorded requests so far."""
         if not self._rows:
@@ -220,30 +228,45 @@ class RecordingSource(PolicySource):
 
 
 def record_requests(
-    bundle: Bundle, *, episodes: int, cycles: int, seed: int = 0, delays: tuple[int, ...] = (3, 4, 5)
+    bundle: Bundle,
+    *,
+    episodes: int,
+    max_seconds: float,
+    seed: int = 0,
+    delays: tuple[int, ...] = (3, 4, 5),
+    first: int = 0,
 ) -> RequestBuffer:
-    """Run a bundle's (reference) policy in the executor on its robot's task suite and record
-    every request: per episode a seeded scene reset and a sampled feasible instruction, `cycles`
-    control cycles with a request every layout.stride cycles and k drawn from `delays`, chunks
-    mapped by ChunkIK in the layout's action space. Episode e's requests carry episode = e."""
-    if episodes < 1 or cycles < 1 or not delays or min(delays) < 2:
-        raise CandidateError(f"episodes {episodes}, cycles {cycles}, delays {delays}: need >= 1, >= 1, all k >= 2")
+    """Run a bundle's (reference) policy on its robot's task suite, as the evaluation runs it,
+    and record every request: per episode a seeded scene reset and a sampled feasible
+    instruction, run until it succeeds or `max_seconds` of simulated time have passed (full
+    length: a failing run's late requests are the states a policy drifts into), a request every
+    layout.stride cycles with k drawn from `delays`, chunks mapped by ChunkIK in the layout's
+    action space on the scene's table. Episode e (first, first + 1, ...) is seeded (seed, e)
+    and its requests carry episode = e, so that disjoint `first` ranges share no scene."""
+    if episodes < 1 or not max_seconds > 0 or not delays or min(delays) < 2 or first < 0:
+        raise CandidateError(f"episodes {episodes}, max_seconds {max_seconds}, delays {delays}, first {first}: "
+                             "need >= 1, > 0, all k >= 2, >= 0")  # fmt: skip
     scene = make_scene(bundle.robot)
     mapper = ChunkIK(scene.robot, policy_ik_config(bundle.robot), table=scene.table).mapper(
         bundle.layout.action_space, accept_infeasible=True
     )
-    rng = np.random.default_rng(seed)
     buffers = []
-    for episode in range(episodes):
+    for episode in range(first, first + episodes):
+        rng = np.random.default_rng([seed, episode])
         scene.reset(rng)
         task = sample_task(scene, rng)
-        source = bundle_source(
-            bundle, scene, task.instruction, seed=_seed(seed, _EPISODE_STREAM, episode),
-            source_class=RecordingSource, episode=episode,
-        )
-        delay = RandomDelay(tuple(delays), rng)
-        AsyncExecutor(scene.servo, source, mapper, delay, horizon=bundle.layout.stride).run(cycles)
-        buffers.append(source.buffer())
+        sources: list[RecordingSource] = []
+
+        def factory(scene, task, rng, episode=episode):
+            sources.append(bundle_source(bundle, scene, task.instruction, seed=_seed(seed, _EPISODE_STREAM, episode),
+                                         source_class=RecordingSource, episode=episode))  # fmt: skip
+            return sources[-1]
+
+        delay = RandomDelay(tuple(delays), np.random.default_rng([seed, episode, 1]))
+        run_episode(scene, task, factory, mapper, delay, bundle.layout.stride, max_seconds, rng)
+        buffers += [source.buffer() for source in sources if source.recorded]
+    if not buffers:
+        raise CandidateError(f"{episodes} episodes recorded no request")
     return RequestBuffer.concatenate(buffers)
 
 
@@ -257,7 +280,8 @@ class CandidateConfig:
     Attributes:
         candidates: N >= 2 chunks per request, from N noises.
         energy_draws: (tau, noise) draws whose mean native energy is a candidate's reference
-            energy; tau ~ U(0, 1), the same draws for all of a request's candidates.
+            energy, the same draws for all of a request's candidates; tau cycles over the
+            policy's sampling_times() (cycled_taus).
         max_energy_gap: a pair is dropped when its reference energies differ by more than this
             fraction of their mean, |E_i - E_j| > gap (E_i + E_j) / 2 (relative, so that one
             value serves policies whose energies have different scales).
@@ -310,10 +334,23 @@ def seeded_noise(seed: int, H: int, d_a: int) -> torch.Tensor:
     return torch.randn((H, d_a), generator=torch.Generator().manual_seed(seed))
 
 
-def energy_draws(seed: int, request: int, draws: int, H: int, d_a: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Request `request`'s shared draws: tau (draws,) ~ U(0, 1) and noise (draws, H, d_a)."""
+def cycled_taus(taus: tuple[float, ...], draws: int, offsets: torch.Tensor) -> torch.Tensor:
+    """Flow times (D, P) float64: draw d of row p takes taus[(offsets[p] + d) mod len(taus)], so
+    that D draws cover the times evenly (exactly D / len(taus) each when that divides)."""
+    grid = torch.tensor(taus, dtype=torch.float64)
+    index = (offsets[None, :] + torch.arange(draws)[:, None]) % len(taus)
+    return grid[index]
+
+
+def energy_draws(
+    seed: int, request: int, draws: int, H: int, d_a: int, taus: tuple[float, ...]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Request `request`'s shared draws: tau (draws,) float32 cycled over `taus` from a seeded
+    offset (cycled_taus) and noise (draws, H, d_a)."""
     generator = torch.Generator().manual_seed(_seed(seed, _ENERGY_STREAM, request))
-    return torch.rand(draws, generator=generator), torch.randn((draws, H, d_a), generator=generator)
+    offset = torch.randint(len(taus), (1,), generator=generator)
+    tau = cycled_taus(taus, draws, offset)[:, 0].float()
+    return tau, torch.randn((draws, H, d_a), generator=generator)
 
 
 @dataclass(frozen=True)
@@ -325,12 +362,14 @@ class Candidates:
         seeds: (R, N) int64 the seeds of their noise (noise_seed, seeded_noise).
         energies: (R, N) float64 frozen reference energies (mean native energy over the draws).
         config: the CandidateConfig they were drawn with.
+        energy_taus: the flow times the energies' draws cycled over (the policy's sampling_times()).
     """
 
     chunks: np.ndarray
     seeds: np.ndarray
     energies: np.ndarray
     config: CandidateConfig
+    energy_taus: tuple[float, ...]
 
 
 @torch.no_grad()  # not inference_mode: RTC's guidance differentiates through the network
@@ -342,6 +381,7 @@ def sample_candidates(
     policy.eval()
     N, D = config.candidates, config.energy_draws
     H, d_a = requests.prefix.shape[1:]
+    times = tuple(float(t) for t in policy.sampling_times())
     chunks, seeds, energies = [], [], []
     for start in range(0, len(requests), config.batch_size):
         index = np.arange(start, min(start + config.batch_size, len(requests)))
@@ -350,14 +390,14 @@ def sample_candidates(
         seed = np.array([noise_seed(config.seed, r, j) for r in index for j in range(N)], dtype=np.int64)
         noise = torch.stack([seeded_noise(int(s), H, d_a) for s in seed])
         chunk = policy.sample(condition, noise=noise)
-        taus, noises = zip(*(energy_draws(config.seed, r, D, H, d_a) for r in index))
+        taus, noises = zip(*(energy_draws(config.seed, r, D, H, d_a, times) for r in index))
         tau = torch.stack(taus).repeat_interleave(N, dim=0)  # (B N, D)
         eps = torch.stack(noises).repeat_interleave(N, dim=0)  # (B N, D, H, d_a)
         energy = torch.stack([policy.energy(condition, chunk, tau[:, d], eps[:, d]) for d in range(D)]).mean(0)
         chunks.append(chunk.reshape(len(index), N, H, d_a).numpy())
         seeds.append(seed.reshape(len(index), N))
         energies.append(energy.double().reshape(len(index), N).numpy())
-    return Candidates(np.concatenate(chunks), np.concatenate(seeds), np.concatenate(energies), config)
+    return Candidates(np.concatenate(chunks), np.concatenate(seeds), np.concatenate(energies), config, times)
 
 
 # ---------------------------------------------------------------------------------- pairs
@@ -374,7 +414,8 @@ class PreferencePairs:
         preferred_cost, rejected_cost: (P,) float64 J_cont of each (eq:preference_cost), rad^2.
         confidence: (P,) float64 q = min(1, margin / margin_scale) in (0, 1].
         preferred_energy, rejected_energy: (P,) float64 their frozen reference energies.
-        meta: the CandidateConfig (as a dict) and the counts of what ranking dropped.
+        meta: the CandidateConfig (as a dict), the counts of what ranking dropped, the request
+            count and "energy_taus", the flow times the energies were scored at.
     """
 
     request: np.ndarray
@@ -403,6 +444,28 @@ class PreferencePairs:
         """(P,) J_cont(A-) - J_cont(A+) > 0."""
         return self.rejected_cost - self.preferred_cost
 
+    @classmethod
+    def concatenate(cls, parts: list["PreferencePairs"], requests: list[int]) -> "PreferencePairs":
+        """The pairs of several request buffers as pairs of their concatenation
+        (RequestBuffer.concatenate, same order): part i's request rows shift by the requests of
+        the parts before it (`requests`, one count per part). meta: the first part's config and
+        energy taus, the dropped counts and requests summed.
+
+        Raises:
+            CandidateError: no parts, a count per part missing, or parts scored at other taus.
+        """
+        if not parts or len(parts) != len(requests):
+            raise CandidateError(f"{len(parts)} pair parts with {len(requests)} request counts: expected >= 1, equal")
+        taus = {tuple(p.meta.get("energy_taus", ())) for p in parts}
+        if len(taus) > 1:
+            raise CandidateError(f"pair parts scored at different flow times {sorted(taus)}")
+        offsets = np.concatenate([[0], np.cumsum(requests)[:-1]]).astype(np.int64)
+        arrays = {k: np.concatenate([getattr(p, k) for p in parts]) for k in _arrays(parts[0])}
+        arrays["request"] = np.concatenate([p.request + offset for p, offset in zip(parts, offsets)])
+        dropped = {k: sum(p.meta["dropped"][k] for p in parts) for k in parts[0].meta["dropped"]}
+        meta = {**parts[0].meta, "dropped": dropped, "requests": int(sum(requests))}
+        return cls(**arrays, meta=meta)
+
     def save(self, path: str | Path) -> Path:
         """Write the directory `path` (arrays.safetensors + meta.json); returns it."""
         return _save(path, _arrays(self), {"format": PAIRS_FORMAT, **self.meta})
@@ -416,6 +479,30 @@ class PreferencePairs:
             return cls(**arrays, meta=meta)
         except TypeError as exc:
             raise CandidateError(f"{Path(path)}: corrupt preference pairs ({exc})") from exc
+
+
+def join_parts(parts: list[tuple[RequestBuffer, PreferencePairs]]) -> tuple[RequestBuffer, PreferencePairs]:
+    """One (requests, pairs) of several, in order: the buffers concatenated, the pairs' request
+    rows shifted to match (PreferencePairs.concatenate)."""
+    buffers = [requests for requests, _ in parts]
+    pairs = PreferencePairs.concatenate([p for _, p in parts], [len(b) for b in buffers])
+    return RequestBuffer.concatenate(buffers), pairs
+
+
+def load_parts(path: str | Path) -> tuple[RequestBuffer, PreferencePairs]:
+    """The requests and pairs of a preference data folder: `requests/` and `pairs/`, or the
+    parts `part-XXXX/` (each holding both) joined in order (join_parts).
+
+    Raises:
+        CandidateError: the folder holds neither.
+    """
+    path = Path(path)
+    if (path / "pairs" / "meta.json").is_file():
+        return RequestBuffer.load(path / "requests"), PreferencePairs.load(path / "pairs")
+    parts = sorted(p for p in path.glob("part-*") if (p / "pairs" / "meta.json").is_file())
+    if not parts:
+        raise CandidateError(f"{path}: neither pairs/ nor part-*/pairs/")
+    return join_parts([(RequestBuffer.load(p / "requests"), PreferencePairs.load(p / "pairs")) for p in parts])
 
 
 def map_candidate(
@@ -530,7 +617,8 @@ def rank_candidates(
         confidence=np.minimum(1.0, margin / config.margin_scale),
         preferred_energy=candidates.energies[r, plus],
         rejected_energy=candidates.energies[r, minus],
-        meta={"config": asdict(config), "dropped": dropped, "requests": len(requests)},
+        meta={"config": asdict(config), "dropped": dropped, "requests": len(requests),
+              "energy_taus": list(candidates.energy_taus)},  # fmt: skip
     )
 
 

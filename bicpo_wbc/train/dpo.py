@@ -8,21 +8,31 @@ of the policy as reference,
     L_pref  = -q log sigmoid(beta Delta)                                     eq:dpo
     L       = L_pref + lambda_+ E(A+) + lambda_rep L_replay                  eq:total_loss
 
-with every energy the mean over `energy_draws` (tau, noise) draws, tau ~ U(0, 1), the same draws
-for A+ and A-, the policy and the reference. L_replay is the policy's own training loss on a
-batch of demonstration pairs.
+with every energy the mean over `energy_draws` (tau, noise) draws, the same draws for A+ and A-,
+the policy and the reference. L_replay is the policy's own training loss on a batch of
+demonstration pairs.
+
+Where the energies are scored. The draws' flow times are the ones the policy's sampler visits
+(`ChunkPolicy.sampling_times`: BICPO-VLA's two Euler steps read its expert at tau = 1 and 1/2,
+a host's n steps at 1, 1 - 1/n, ..., 1/n), not tau ~ U(0, 1): a preference scored where the
+sampler never reads the network does not move the chunks it produces. Two candidates of one
+request start from different noises but are nearly the same chunk at tau = 1, so their energies
+differ mostly at the later steps.
+
+The support weight. At Delta = 0 the preference term pulls E(A+) down and E(A-) up with the same
+weight q beta / 2 (the derivative of -q log sigmoid(beta Delta)). Two candidates of one request
+are close, so raising E(A-) raises E(A+) with it: with lambda_+ below q beta / 2 the preferred
+chunk loses support and the sampler drifts off both candidates. lambda_+ = None takes
+mean(q) beta / 2 over the pairs (`support_weight`), so that the energy of the pair as a whole
+cannot rise at the start of training.
 
 Energy normalization. Every E is the policy's native `ChunkPolicy.energy`: a MEAN over the
 chunk's H d_a elements of the squared velocity error (BicpoVLA: eq:energy, the mean of its two
 stage energies, each a mean over its elements). beta multiplies a difference of such per-element
 means, so beta Delta = 1 at a per-element shift of 1/beta relative to the reference, whatever H
 and d_a are. Measure the reference's scale E_s as the mean of PreferencePairs.preferred_energy
-and rejected_energy and set beta ~ 1 / E_s: beta Delta = 1 where the relative shift is one mean
-energy. The default beta = 10 is that for E_s = 0.1, the scale of the trained Panda bundles on
-normalized actions (an untrained policy sits near 2). A ten times larger beta (10 / E_s) drove
-BICPO-VLA's chunks away from the rejected candidates until its handoff costs doubled
-(docs/RESULTS.md). Over the 160 elements of a Panda chunk (H = 16, d_a = 10) beta = 10 is
-10 / 160 ~ 0.06 per summed element.
+and rejected_energy, scored at the same flow times as DPO's draws (`train_dpo` checks that they
+are), and set beta ~ 1 / E_s: beta Delta = 1 where the relative shift is one mean energy.
 
 What is trained (dpo_parameters):
 - BicpoVLA: only P_psi, W_g and the expert's self-attention, MLPs and head
@@ -41,6 +51,7 @@ Shapes: P pairs per batch, D energy draws, H chunk length, d_a action dimension.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Iterator, Optional
@@ -53,7 +64,7 @@ from tqdm import tqdm
 
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.train.batches import Pairs
-from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer
+from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer, cycled_taus
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.bicpo_vla import BicpoVLA
 from policies.flow_matching import FlowMatchingPolicy
@@ -72,7 +83,8 @@ class DPOConfig:
     Attributes:
         beta: the inverse temperature on Delta, a difference of per-element MEAN energies (see the
             module docstring for the default 10).
-        lambda_plus: lambda_+, the weight of E(A+) (keeps the preferred chunk supported).
+        lambda_plus: lambda_+, the weight of E(A+) (keeps the preferred chunk supported); None:
+            the support weight mean(q) beta / 2 of the pairs trained on (`support_weight`).
         lambda_replay: lambda_rep, the weight of the policy's own loss on demonstration pairs;
             0 runs without replay.
         steps: optimizer updates.
@@ -82,25 +94,21 @@ class DPOConfig:
         seed: each step s draws its pairs, energy draws and replay batch from a generator seeded
             from (seed, s).
         energy_draws: D, (tau, noise) draws averaged in every energy.
-        tau_range: the flow times of the draws, tau ~ U(tau_range). The default (0, 1) is the
-            expectation of eq:stage_energy over the whole path, right for a policy that samples
-            along it (the hosts' Euler steps). BICPO-VLA's first sampling step reads its expert
-            at tau = 1 (eq:coarse_stage; the paper's only one): the pipeline prefers there,
-            (1, 1), also for its two steps, which read it at 1/2 too (measured better than
-            (1/2, 1): docs/RESULTS.md).
+        taus: the flow times of the draws (see `draw_energy_samples`); None: the policy's own
+            `sampling_times()`, where its sampler reads the network.
         grad_clip: max global gradient norm, or None.
         progress: show a tqdm bar.
     """
 
     beta: float = 10.0
-    lambda_plus: float = 1.0
+    lambda_plus: float | None = None
     lambda_replay: float = 1.0
     steps: int = 1000
     lr: float = 5e-5
     batch_size: int = 32
     seed: int = 0
     energy_draws: int = 4
-    tau_range: tuple[float, float] = (0.0, 1.0)
+    taus: tuple[float, ...] | None = None
     grad_clip: float | None = 1.0
     progress: bool = True
 
@@ -108,15 +116,18 @@ class DPOConfig:
         if not (np.isfinite(self.beta) and self.beta > 0):
             raise DPOError(f"beta = {self.beta}, expected finite and > 0")
         for name in ("lambda_plus", "lambda_replay"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise DPOError(f"{name} = {getattr(self, name)}, expected finite and >= 0")
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value >= 0):
+                raise DPOError(f"{name} = {value}, expected finite and >= 0")
+        if self.lambda_replay is None:
+            raise DPOError("lambda_replay = None, expected a finite weight >= 0")
         for name in ("steps", "batch_size", "energy_draws"):
             if getattr(self, name) < 1:
                 raise DPOError(f"{name} = {getattr(self, name)}, expected >= 1")
         if not (np.isfinite(self.lr) and self.lr > 0):
             raise DPOError(f"lr = {self.lr}, expected finite and > 0")
-        if not 0.0 <= self.tau_range[0] <= self.tau_range[1] <= 1.0:
-            raise DPOError(f"tau_range = {self.tau_range}, expected 0 <= low <= high <= 1")
+        if self.taus is not None and not (self.taus and all(0.0 <= t <= 1.0 for t in self.taus)):
+            raise DPOError(f"taus = {self.taus}, expected None or a non-empty tuple of flow times in [0, 1]")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise DPOError(f"grad_clip = {self.grad_clip}, expected > 0 or None")
 
@@ -203,12 +214,19 @@ class EnergyDraws:
 
 
 def draw_energy_samples(
-    draws: int, like: torch.Tensor, generator: torch.Generator, tau_range: tuple[float, float] = (0.0, 1.0)
+    draws: int, like: torch.Tensor, generator: torch.Generator, taus: tuple[float, ...]
 ) -> EnergyDraws:
-    """D draws tau ~ U(tau_range), noise ~ N(0, I) for chunks shaped like `like` (P, H, d_a)."""
-    low, high = tau_range
-    tau = low + (high - low) * torch.rand((draws, like.shape[0]), generator=generator, dtype=like.dtype)
+    """D draws for chunks shaped like `like` (P, H, d_a): tau cycled over `taus` from a random
+    offset per row (cycled_taus), noise ~ N(0, I)."""
+    offsets = torch.randint(len(taus), (like.shape[0],), generator=generator)
+    tau = cycled_taus(taus, draws, offsets).to(like.dtype)
     return EnergyDraws(tau=tau, noise=torch.randn((draws, *like.shape), generator=generator, dtype=like.dtype))
+
+
+def support_weight(confidence: np.ndarray, beta: float) -> float:
+    """lambda_+ = mean(q) beta / 2: the weight with which the preference term pulls E(A+) down
+    at Delta = 0 (see the module docstring)."""
+    return float(np.mean(confidence)) * beta / 2.0
 
 
 def mean_energy(policy: ChunkPolicy, condition, chunk: torch.Tensor, draws: EnergyDraws) -> torch.Tensor:
@@ -276,7 +294,10 @@ def dpo_terms(
     generator: torch.Generator | None = None,
 ) -> LossTerms:
     """L = L_pref + lambda_+ E(A+) + lambda_rep L_replay (eq:total_loss) on one batch; `replay`
-    (demonstration pairs with targets) and `generator` (its loss noise) are used when given."""
+    (demonstration pairs with targets) and `generator` (its loss noise) are used when given.
+    config.lambda_plus must be set (train_dpo resolves None to `support_weight`)."""
+    if config.lambda_plus is None:
+        raise DPOError("dpo_terms needs config.lambda_plus; train_dpo sets it from the pairs (support_weight)")
     delta, plus = preference_delta(policy, reference, batch, draws)
     preference = preference_loss(delta, batch.confidence, config.beta)
     replay_loss = _replay(policy, replay, generator)
@@ -314,6 +335,21 @@ def _check_data(pairs: PreferencePairs, requests: RequestBuffer, replay_pairs: P
         raise DPOError(f"lambda_replay = {config.lambda_replay} needs replay_pairs (demonstrations), got None")
 
 
+def energy_times(policy: ChunkPolicy, pairs: PreferencePairs, config: DPOConfig) -> tuple[float, ...]:
+    """The flow times of the draws: config.taus, or the policy's sampling_times().
+
+    Raises:
+        DPOError: the pairs' reference energies (and so a beta taken from them) were scored at
+            other flow times (their meta["energy_taus"]).
+    """
+    taus = tuple(float(t) for t in (policy.sampling_times() if config.taus is None else config.taus))
+    scored = pairs.meta.get("energy_taus")
+    if scored is not None and tuple(float(t) for t in scored) != taus:
+        raise DPOError(f"the pairs' energies were scored at tau = {tuple(scored)}, but DPO draws tau = {taus}: "
+                       "beta from those energies would be on another scale; sample the candidates at these taus")  # fmt: skip
+    return taus
+
+
 #: One step's objective from its pair batch, energy draws, replay batch (or None) and generator.
 StepLoss = Callable[[PairBatch, EnergyDraws, Optional[PolicyBatch], torch.Generator], LossTerms]
 
@@ -331,6 +367,7 @@ def _fit(
     """The shared loop: per step s, a generator seeded from (seed, s) draws the pair batch, the
     energy draws and the replay batch (and its loss noise); AdamW on dpo_parameters only."""
     _check_data(pairs, requests, replay_pairs, config)
+    taus = energy_times(policy, pairs, config)
     parameters = dpo_parameters(policy)
     use_replay = replay_pairs is not None and config.lambda_replay > 0
     with _training(policy, parameters):
@@ -341,7 +378,7 @@ def _fit(
             generator = torch.Generator().manual_seed(seed)
             index = torch.randint(len(pairs), (config.batch_size,), generator=generator).numpy()
             batch = pair_batch(pairs, requests, index)
-            draws = draw_energy_samples(config.energy_draws, batch.preferred, generator, config.tau_range)
+            draws = draw_energy_samples(config.energy_draws, batch.preferred, generator, taus)
             replay = replay_pairs.sampler()(generator, config.batch_size) if use_replay else None
             terms = step_loss(batch, draws, replay, generator)
             if not torch.isfinite(terms.total):
@@ -368,9 +405,12 @@ def train_dpo(
 ) -> ChunkPolicy:
     """Fine-tune `policy` in place by reference-relative Flow-DPO (eq:total_loss) against a frozen
     copy of itself taken here; returns it. `replay_pairs` are demonstration pairs for L_replay
-    (None only with lambda_replay = 0); `on_step(step, terms)` sees every step's LossTerms. Save
-    the result with bicpo_wbc.train.bundle.save_bundle."""
+    (None only with lambda_replay = 0); config.lambda_plus None is the pairs' support_weight;
+    `on_step(step, terms)` sees every step's LossTerms. Save the result with
+    bicpo_wbc.train.bundle.save_bundle."""
     reference = frozen_reference(policy)
+    if config.lambda_plus is None and len(pairs):
+        config = dataclasses.replace(config, lambda_plus=support_weight(pairs.confidence, config.beta))
 
     def step_loss(batch, draws, replay, generator):
         return dpo_terms(policy, reference, batch, draws, config, replay, generator)
@@ -407,13 +447,17 @@ def evaluate_delta(
     draws: int = 16,
     seed: int = 0,
     batch_size: int = 64,
+    taus: tuple[float, ...] | None = None,
 ) -> np.ndarray:
-    """Delta (P,) of every pair (eq:dpo) at `draws` seeded draws: > 0 where the policy prefers A+
-    more than the reference does (a higher relative likelihood of the preferred chunk)."""
+    """Delta (P,) of every pair (eq:dpo) at `draws` seeded draws at flow times `taus` (None: the
+    policy's sampling_times()): > 0 where the policy prefers A+ more than the reference does (a
+    higher relative likelihood of the preferred chunk)."""
+    taus = policy.sampling_times() if taus is None else taus
     generator = torch.Generator().manual_seed(seed)
     deltas = []
     for start in range(0, len(pairs), batch_size):
         batch = pair_batch(pairs, requests, np.arange(start, min(start + batch_size, len(pairs))))
-        delta, _ = preference_delta(policy, reference, batch, draw_energy_samples(draws, batch.preferred, generator))
+        shared = draw_energy_samples(draws, batch.preferred, generator, taus)
+        delta, _ = preference_delta(policy, reference, batch, shared)
         deltas.append(delta.double().numpy())
     return np.concatenate(deltas)
