@@ -385,9 +385,41 @@ def test_continued_training_starts_from_the_bundle_and_keeps_its_normalization(d
     moved = {k: (weights[k] - w).abs().max().item() for k, w in before.policy.state_dict().items()}
     assert max(moved.values()) < 5e-3 and max(moved.values()) > 1e-4
 
+    frozen = continue_training(source, "panda", other.root, tmp_path / "frozen", stage="warmup", steps=2, lr=1e-3,
+                               batch_size=4, progress=False, trains="continuation")  # fmt: skip
+    after = load_bundle(frozen, robot="panda").policy
+    tuned = {id(p) for p in after.continuation_parameters()}
+    changed = {n for (n, p), q in zip(after.named_parameters(), before.policy.parameters()) if not torch.equal(p, q)}
+    allowed = {n for n, p in after.named_parameters() if id(p) in tuned}
+    assert changed and changed <= allowed  # the semantic pathway is exactly the source's
+    assert all(p.requires_grad for p in after.parameters())
+
     with pytest.raises(ValueError, match="stage 'dpo'"):
         continue_training(source, "panda", other.root, tmp_path / "x", stage="dpo", steps=1, lr=1e-3)
+    with pytest.raises(ValueError, match="trains 'some'"):
+        continue_training(source, "panda", other.root, tmp_path / "x", stage="warmup", steps=1, lr=1e-3, trains="some")
     host = train("flow-matching", "panda", dataset.root, tmp_path / "host", steps=1, batch_size=4, size=size,
                  progress=False)["imitation"]  # fmt: skip
     with pytest.raises(ValueError, match="'flow-matching' bundle"):
         continue_training(host, "panda", other.root, tmp_path / "y", stage="imitation", steps=1, lr=1e-3)
+
+
+def test_an_interrupted_stage_resumes_from_its_latest_checkpoint(dataset, tmp_path):
+    import shutil
+
+    from bicpo_wbc.train.imitation import latest_checkpoint, train
+
+    size = ModelSize(16, 2, 1)
+    kwargs = dict(steps=4, lr=1e-3, batch_size=4, size=size, progress=False)
+    whole = train("flow-matching", "panda", dataset.root, tmp_path / "whole", **kwargs)["imitation"]
+    cut = tmp_path / "cut"
+    train("flow-matching", "panda", dataset.root, cut, **kwargs)
+    trainer_dir = cut / "trainer-imitation"
+    assert latest_checkpoint(trainer_dir).name == "step_0000004"
+    shutil.rmtree(trainer_dir / "step_0000004")  # stopped after step 3: its checkpoint is the latest
+    shutil.rmtree(cut / "final")
+    assert latest_checkpoint(trainer_dir).name == "step_0000003"
+    resumed = train("flow-matching", "panda", dataset.root, cut, **kwargs)["imitation"]
+    a, b = load_bundle(whole, robot="panda").policy.state_dict(), load_bundle(resumed, robot="panda").policy.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert latest_checkpoint(tmp_path / "nothing") is None

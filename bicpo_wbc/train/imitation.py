@@ -197,13 +197,26 @@ def train(
 @dataclasses.dataclass(frozen=True)
 class _StageFit:
     """One training stage: its name, the view of the pairs it trains on, whether the bundle it
-    writes feeds the rolled handoff features, its optimizer steps and peak learning rate."""
+    writes feeds the rolled handoff features, its optimizer steps and peak learning rate, and
+    which parameters it trains ("all", or "continuation": BicpoVLA.continuation_parameters,
+    the semantic pathway frozen)."""
 
     name: str
     view: Callable[[Pairs], Pairs]
     handoff_active: bool
     steps: int
     lr: float
+    trains: str = "all"
+
+
+#: Checkpoints a stage writes over its steps; an interrupted stage resumes from the latest.
+STAGE_CHECKPOINTS = 10
+
+
+def latest_checkpoint(directory: Path) -> Path | None:
+    """The trainer checkpoint `step_XXXXXXX/` with the most steps in `directory`, or None."""
+    found = sorted(p for p in directory.glob("step_*") if (p / "trainer.json").is_file())
+    return found[-1] if found else None
 
 
 def _fit_stage(
@@ -211,27 +224,40 @@ def _fit_stage(
     kind: str, tokenizer: WordTokenizer, normalizer: Normalizer, layout: PairLayout, *, batch_size: int, seed: int,
     progress: bool, history_dropout: float,
 ) -> Path:  # fmt: skip
-    """Train `policy` for one stage (trainer state in `out/trainer-<name>`); returns the bundle
-    written to `bundle_dir`."""
+    """Train `policy` for one stage (trainer state in `out/trainer-<name>`, resumed from its
+    latest checkpoint when one is there); returns the bundle written to `bundle_dir`."""
+    trainer_dir = out / f"trainer-{fit.name}"
     config = TrainerConfig(
         steps=fit.steps,
         lr=fit.lr,
         batch_size=batch_size,
         seed=seed,
-        out_dir=str(out / f"trainer-{fit.name}"),
+        out_dir=str(trainer_dir),
         log_every=max(1, fit.steps // 20),
         val_every=max(1, fit.steps // 5),
-        checkpoint_every=fit.steps,
+        checkpoint_every=max(1, fit.steps // STAGE_CHECKPOINTS),
         progress=progress,
     )
     train_batches = fit.view(train_pairs).sampler(history_dropout)
-    Trainer(policy, train_batches, fit.view(val_pairs).batches(batch_size), config).fit()
+    trainable = policy.continuation_parameters() if fit.trains == "continuation" else list(policy.parameters())
+    kept = {id(p) for p in trainable}
+    flags = [(p, p.requires_grad) for p in policy.parameters()]
+    for p, _ in flags:
+        p.requires_grad_(id(p) in kept)
+    try:
+        Trainer(policy, train_batches, fit.view(val_pairs).batches(batch_size), config,
+                resume_from=latest_checkpoint(trainer_dir)).fit()  # fmt: skip
+    finally:
+        for p, flag in flags:
+            p.requires_grad_(flag)
     return save_bundle(bundle_dir, robot=robot_name, kind=kind, policy=policy, tokenizer=tokenizer,
                        normalizer=normalizer, layout=layout, handoff_active=fit.handoff_active)  # fmt: skip
 
 
 #: Stages a bundle can be continued in (`continue_training`).
 CONTINUED_STAGES = ("imitation", "warmup")
+#: What a continued stage may update (`continue_training`).
+TRAINED_SCOPES = ("all", "continuation")
 
 
 def continue_training(
@@ -247,23 +273,29 @@ def continue_training(
     batch_size: int = 64,
     progress: bool = True,
     history_dropout: float = 0.0,
+    trains: str = "all",
 ) -> Path:
     """Train the BICPO-VLA bundle at `source` further on the episodes in `data` (for instance
     the demonstrations plus a new round of corrections); returns the bundle written to
     `out/imitation` (stage "imitation": handoff features held at zero, as in imitation) or
     `out/final` (stage "warmup": the continuation warm-up, handoff features active, which the
     bundle then feeds). The learning rate follows a fresh cosine schedule peaking at `lr`.
+    `trains` "continuation" updates only BicpoVLA.continuation_parameters (P_psi, W_g and the
+    expert's attention, MLPs and head, as DPO does), the semantic pathway that identifies the
+    behavior frozen; "all" updates every parameter.
 
     The source's tokenizer, layout and normalizer are kept, its handoff statistics included, so
     the continued policy reads its inputs exactly as the source did; `data`'s own statistics
     are not fitted.
 
     Raises:
-        ValueError: `stage` is not one of CONTINUED_STAGES, the source is not a BICPO-VLA
-            bundle, or `data` holds another robot's episodes.
+        ValueError: `stage` is not one of CONTINUED_STAGES, `trains` not one of TRAINED_SCOPES,
+            the source is not a BICPO-VLA bundle, or `data` holds another robot's episodes.
     """
     if stage not in CONTINUED_STAGES:
         raise ValueError(f"stage {stage!r}: expected one of {', '.join(CONTINUED_STAGES)}")
+    if trains not in TRAINED_SCOPES:
+        raise ValueError(f"trains {trains!r}: expected one of {', '.join(TRAINED_SCOPES)}")
     bundle = load_bundle(source, robot=robot_name)
     if bundle.kind != "bicpo":
         raise ValueError(f"{source}: a {bundle.kind!r} bundle; continue_training continues BICPO-VLA")
@@ -274,7 +306,7 @@ def continue_training(
                                    bundle.normalizer)  # fmt: skip
     train_pairs, val_pairs = pairs.split(0.1, seed)
     imitation = stage == "imitation"
-    fit = _StageFit(stage, _without_handoff if imitation else (lambda p: p), not imitation, steps, lr)
+    fit = _StageFit(stage, _without_handoff if imitation else (lambda p: p), not imitation, steps, lr, trains)
     bundle_dir = out / ("imitation" if imitation else "final")
     return _fit_stage(bundle.policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, "bicpo",
                       bundle.tokenizer, bundle.normalizer, bundle.layout, batch_size=batch_size, seed=seed,
@@ -294,6 +326,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=positive_int, default=3000, help="optimizer steps per stage")
     parser.add_argument("--lr", type=positive_float, default=3e-4, help="peak learning rate")
     parser.add_argument("--history-dropout", type=fraction, default=0.0)
+    parser.add_argument("--trains", choices=TRAINED_SCOPES, default="all",
+                        help="with --continue-from: every parameter, or only the continuation pathway")
     parser.add_argument("--batch-size", type=positive_int, default=64)
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--out", required=True, type=Path)
@@ -304,7 +338,7 @@ def main(argv: list[str] | None = None) -> None:
               "history_dropout": args.history_dropout}  # fmt: skip
     if args.continue_from is not None:
         written = {args.stage: continue_training(args.continue_from, args.robot, args.data, args.out,
-                                                 stage=args.stage, **kwargs)}  # fmt: skip
+                                                 stage=args.stage, trains=args.trains, **kwargs)}  # fmt: skip
     else:
         written = train(args.policy, args.robot, args.data, args.out, **kwargs)
     for stage, path in written.items():
