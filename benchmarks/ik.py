@@ -26,7 +26,8 @@ import time
 import numpy as np
 
 import robots
-from controllers.ik import ChunkIK, IKConfig, task_space_chunk
+from controllers.ik import ChunkIK, IKConfig
+from controllers.task_space import task_space_chunk
 from robots.model import Robot
 
 

@@ -1,8 +1,9 @@
-"""How joint or task-space targets become safe motion: the IK/QP safety layer (`ik`, `safety`),
+"""How joint or task-space targets become safe motion: the task-space action representation
+(`task_space`), the IK/QP safety layer (`ik`, its collision limit `collision_limit`, `safety`),
 Ruckig timing (`timing`) and the MuJoCo servo (`servo`).
 
-The IK layer's public names are re-exported here, imported on first use (mink, qpsolvers and
-scipy take about half a second to import; `controllers.timing` alone does not need them):
+The public names are re-exported here, imported on first use (the IK brings in mink, qpsolvers
+and scipy; `controllers.timing` and `controllers.task_space` do not need them):
 
     >>> from controllers import ChunkIK, IKConfig
 """
@@ -10,15 +11,9 @@ scipy take about half a second to import; `controllers.timing` alone does not ne
 from importlib import import_module
 
 _EXPORTS = {
-    "ArmLayout": "controllers.ik",
     "ChunkIK": "controllers.ik",
     "ChunkResult": "controllers.ik",
     "IKConfig": "controllers.ik",
-    "TaskSpaceLayout": "controllers.ik",
-    "rotation_from_6d": "controllers.ik",
-    "rotation_to_6d": "controllers.ik",
-    "task_space_chunk": "controllers.ik",
-    "task_space_layout": "controllers.ik",
     "Clamp": "controllers.safety",
     "CollisionChecker": "controllers.safety",
     "IKConfigError": "controllers.safety",
@@ -29,6 +24,12 @@ _EXPORTS = {
     "check_plan_within_limits": "controllers.safety",
     "collision_model": "controllers.safety",
     "resolve_groups": "controllers.safety",
+    "ArmLayout": "controllers.task_space",
+    "TaskSpaceLayout": "controllers.task_space",
+    "rotation_from_6d": "controllers.task_space",
+    "rotation_to_6d": "controllers.task_space",
+    "task_space_chunk": "controllers.task_space",
+    "task_space_layout": "controllers.task_space",
     "trajectory_position_range": "controllers.extrema",
 }
 

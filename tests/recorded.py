@@ -4,7 +4,7 @@ import numpy as np
 
 from bicpo_wbc.data import Episode
 from bicpo_wbc.sim.observations import observe
-from controllers.ik import task_space_chunk
+from controllers.task_space import task_space_chunk
 
 
 def moving_episode(scene, seed, cycles=40):

@@ -2,6 +2,8 @@
 typed errors, and the fallbacks when the QP misbehaves."""
 
 import dataclasses
+import subprocess
+import sys
 
 import mink
 import numpy as np
@@ -9,16 +11,15 @@ import pytest
 
 import robots
 from controllers.errors import ControllerError
-from controllers.ik import (
-    ChunkIK,
-    IKConfig,
+from controllers.ik import ChunkIK, IKConfig
+from controllers.safety import Clamp, IKConfigError, InvalidChunkError, InvalidSeedError, NonFiniteInputError
+from controllers.task_space import (
     rotation_angle,
     rotation_from_6d,
     rotation_to_6d,
     task_space_chunk,
     task_space_layout,
 )
-from controllers.safety import Clamp, IKConfigError, InvalidChunkError, InvalidSeedError, NonFiniteInputError
 from robots.spec import TABLE_GEOM
 
 #: Tracking tolerances on reachable chunks (the IK's own feasibility tolerances are 2 mm and
@@ -80,6 +81,23 @@ def test_task_space_chunk_is_forward_kinematics(robot):
             np.testing.assert_allclose(row[arm.position], pose[:3, 3])
             np.testing.assert_allclose(rotation_from_6d(row[arm.rotation]), pose[:3, :3], atol=1e-12)
             assert row[arm.gripper.start] == q[arm.gripper_channel]
+
+
+def test_the_task_space_representation_loads_no_mink():
+    """Encoding a task-space chunk and decoding its rotations, in a fresh interpreter, loads
+    neither mink nor the IK's QP solvers."""
+    code = (
+        "import sys, numpy as np, robots\n"
+        "from controllers.task_space import rotation_from_6d, task_space_chunk, task_space_layout\n"
+        "robot = robots.load_robot('aloha')\n"
+        "layout = task_space_layout(robot.spec)\n"
+        "chunk = task_space_chunk(robot, robot.spec.home[None])\n"
+        "rotation_from_6d(chunk[:, layout.arms[0].rotation])\n"
+        "print(sorted(m for m in ('mink', 'qpsolvers', 'daqp') if m in sys.modules))\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]"
 
 
 # ---------------------------------------------------------------------------------- rotations

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from ruckig import InputParameter, Ruckig, Trajectory
 
 from controllers.errors import TrajectoryError
-from controllers.ik import ChunkIK, task_space_chunk
+from controllers.ik import ChunkIK
 from controllers.safety import (
     CollisionChecker,
     InvalidChunkError,
@@ -24,6 +24,7 @@ from controllers.safety import (
     check_plan_within_limits,
     trajectory_position_range,
 )
+from controllers.task_space import task_space_chunk
 from controllers.timing import CyclePlan, JointTiming, ServoState
 from robots.errors import RobotSpecError
 from robots.spec import TABLE_GEOM, TableSpec

@@ -1,7 +1,7 @@
 """Scripted experts: a task-space waypoint plan per instruction type, served as a chunk source.
 
 An expert (`Expert`, built by `make_expert`) is a `ChunkSource` with alignment "handoff": at each
-request it returns the task-space chunk (H, d_a) (layout of `controllers.ik.task_space_layout`)
+request it returns the task-space chunk (H, d_a) (layout of `controllers.task_space.task_space_layout`)
 that starts at the handoff cycle r + k, sampled from its plan and replanned from the current
 state: it reads the object poses from the scene at request time and starts from the rolled
 handoff, the end-effector pose of the last outgoing command u_{r+k-1}
@@ -62,7 +62,7 @@ from bicpo_wbc.sim.errors import SimError
 from bicpo_wbc.sim.predicates import LIFT_HEIGHT, PUSH_DISTANCE, height
 from bicpo_wbc.sim.scenes import Scene
 from bicpo_wbc.sim.tasks import Task
-from controllers.ik import rotation_to_6d, task_space_layout
+from controllers.task_space import rotation_to_6d, task_space_layout
 from robots.model import mujoco_frame_pose
 
 

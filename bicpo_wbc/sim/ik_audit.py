@@ -35,7 +35,8 @@ import robots
 from bicpo_wbc.cli import non_negative_int, positive_int
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.sim.scenes import Scene, make_scene
-from controllers.ik import ChunkIK, IKConfig, task_space_chunk
+from controllers.ik import ChunkIK, IKConfig
+from controllers.task_space import task_space_chunk
 
 #: A contact deeper than this counts as penetrating, m.
 PENETRATION_TOLERANCE = 1e-3
