@@ -94,7 +94,7 @@ def record_dataset(out: Path, episodes: int, copies: int, cycles: int, seed: int
     from bicpo_wbc.data import Episode, write_dataset
     from bicpo_wbc.sim import make_scene, sample_task
     from bicpo_wbc.sim.observations import observe
-    from controllers.ik import task_space_chunk
+    from controllers.task_space import task_space_chunk
 
     scene = make_scene("panda")
     spec, recorded = scene.robot.spec, []

@@ -36,7 +36,8 @@ from bicpo_wbc.executor import ChunkRequest, FixedDelay
 from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
 from bicpo_wbc.sim import make_scene, sample_task
 from bicpo_wbc.train.bundle import Bundle, load_bundle
-from controllers.ik import ChunkIK, IKConfig, task_space_layout
+from controllers.ik import ChunkIK, IKConfig
+from controllers.task_space import task_space_layout
 
 COLORS = ("red", "green", "blue")
 

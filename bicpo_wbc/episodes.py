@@ -14,7 +14,7 @@ control cycle t:
     state         [q; v] measured at the start of cycle t (`bicpo_wbc.sim.observe`), (2n,)
     objects       the object tokens at the start of cycle t, flattened, (MAX_OBJECTS * TOKEN_DIM,)
     action        the joint command executed in cycle t, (n,)
-    task_action   the task-space action of that command: `controllers.ik.task_space_chunk` of the
+    task_action   the task-space action of that command: `controllers.task_space.task_space_chunk` of the
                   executed joint command (forward kinematics and the commanded gripper opening),
                   so it is defined for every cycle, holds and fallbacks included, (d_a,)
     servo_*       the servo setpoint state at the start of cycle t (before `execute`), (n,) each;
@@ -56,7 +56,8 @@ from bicpo_wbc.sim import (
     sample_task,
 )
 from bicpo_wbc.sim.experts import ExpertConfig, make_expert
-from controllers.ik import ChunkIK, IKConfig, task_space_chunk
+from controllers.ik import ChunkIK, IKConfig
+from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
 
 #: A source factory: (scene, task, rng) -> the chunk source that carries out the task.

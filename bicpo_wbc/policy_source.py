@@ -18,7 +18,8 @@ from bicpo_wbc.executor import ChunkRequest
 from bicpo_wbc.sim.observations import observe
 from bicpo_wbc.sim.scenes import Scene
 from bicpo_wbc.train.batches import Normalizer, PairLayout
-from controllers.ik import IKConfig, task_space_chunk
+from controllers.ik import IKConfig
+from controllers.task_space import task_space_chunk
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.encoders import WordTokenizer
 

@@ -27,7 +27,8 @@ from bicpo_wbc.train.candidates import (
     seeded_noise,
 )
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
-from controllers.ik import ChunkIK, task_space_chunk
+from controllers.ik import ChunkIK
+from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
 from policies.base import PolicyBatch
 

@@ -9,7 +9,7 @@ from bicpo_wbc.diagnose import diagnose, recolored, report
 from bicpo_wbc.train.batches import Normalizer, PairLayout
 from bicpo_wbc.train.bundle import Bundle
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
-from controllers.ik import task_space_chunk
+from controllers.task_space import task_space_chunk
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

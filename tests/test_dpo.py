@@ -34,7 +34,8 @@ from bicpo_wbc.train.dpo import (
     train_sft,
 )
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
-from controllers.ik import ChunkIK, task_space_chunk
+from controllers.ik import ChunkIK
+from controllers.task_space import task_space_chunk
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.rtc import RTCConfig, RTCSampler
 

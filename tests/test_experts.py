@@ -16,7 +16,8 @@ from bicpo_wbc.episodes import (
 from bicpo_wbc.executor import FixedDelay
 from bicpo_wbc.rollout import HandoffRollout
 from bicpo_wbc.sim.experts import ExpertConfig, ExpertError, make_expert
-from controllers.ik import ChunkIK, IKConfig, task_space_chunk
+from controllers.ik import ChunkIK, IKConfig
+from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
 
 

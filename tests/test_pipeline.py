@@ -19,7 +19,7 @@ from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle, save_d
 from bicpo_wbc.train.candidates import CandidateConfig, PreferencePairs, RequestBuffer
 from bicpo_wbc.train.dpo import dpo_parameters
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
-from controllers.ik import task_space_chunk
+from controllers.task_space import task_space_chunk
 from policies.bicpo_vla import BicpoVLA
 from policies.rtc import RTCConfig
 from recorded import moving_episode

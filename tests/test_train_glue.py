@@ -25,7 +25,7 @@ from bicpo_wbc.train.batches import (
 from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle
 from bicpo_wbc.train.referents import named_objects
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
-from controllers.ik import task_space_chunk
+from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
 from recorded import moving_episode
 

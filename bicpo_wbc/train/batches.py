@@ -40,7 +40,7 @@ from bicpo_wbc.data import Dataset
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.rollout import HandoffRollout
 from bicpo_wbc.train.referents import named_objects
-from controllers.ik import ARM_DIM, task_space_chunk, task_space_layout
+from controllers.task_space import ARM_DIM, task_space_chunk, task_space_layout
 from controllers.timing import ServoState
 from policies.base import PolicyBatch
 from policies.encoders import WordTokenizer

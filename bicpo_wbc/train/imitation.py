@@ -72,7 +72,7 @@ def make_policy(
     BicpoConfig fields (the ablation switches, e.g. {"use_haar": False}), BICPO-VLA only."""
     if variant and kind != "bicpo":
         raise ValueError(f"variant {variant} given for a {kind!r} policy; only BICPO-VLA has ablation switches")
-    from controllers.ik import task_space_layout
+    from controllers.task_space import task_space_layout
 
     d_a = task_space_layout(robot.spec).dim if layout.action_space == "task" else robot.spec.n
     n = robot.spec.n
