@@ -28,8 +28,8 @@ from pathlib import Path
 import torch
 
 import robots
-from bicpo_wbc.train.batches import PairLayout
-from bicpo_wbc.train.bundle import load_bundle
+from bicpo_wbc.runtime.bundle import load_bundle
+from bicpo_wbc.runtime.features import PairLayout
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 from policies.base import PolicyBatch
 from policies.rtc import RTCConfig, RTCSampler

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 import robots
-from bicpo_wbc.rollout import HandoffRollout
+from bicpo_wbc.runtime.rollout import HandoffRollout
 from controllers.errors import TrajectoryError
 from controllers.servo import MujocoServo
 from controllers.timing import JointTiming, ServoState

@@ -25,7 +25,7 @@ from collections import defaultdict
 from contextlib import contextmanager
 
 from bicpo_wbc.episodes import expert_episode
-from bicpo_wbc.rollout import HandoffRollout
+from bicpo_wbc.runtime.rollout import HandoffRollout
 from bicpo_wbc.sim.experts import Expert
 from controllers.ik import ChunkIK
 from controllers.servo import MujocoServo

@@ -46,6 +46,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 #: The training code an old revision contributes (the rest of the tree is the current one).
 TRAINING_FILES = (
+    "bicpo_wbc/runtime/features.py",
     "bicpo_wbc/train/batches.py",
     "bicpo_wbc/train/imitation.py",
     "policies/trainer.py",
@@ -137,8 +138,9 @@ def _setup(task: dict):
 
     import robots
     from bicpo_wbc.data import load_dataset
+    from bicpo_wbc.runtime.features import PairLayout
     from bicpo_wbc.sim.observations import MAX_OBJECTS
-    from bicpo_wbc.train.batches import Normalizer, PairLayout, build_pairs, with_handoff_normalized
+    from bicpo_wbc.train.batches import build_pairs, dataset_normalizer, with_handoff_normalized
     from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 
     torch.set_num_threads(1)
@@ -146,7 +148,7 @@ def _setup(task: dict):
     robot = robots.load_robot(dataset.robot)
     layout = PairLayout(alignment="handoff", proprio="position_pose")
     tokenizer = suite_tokenizer(dataset.robot)
-    normalizer = Normalizer.from_dataset(dataset, layout.action_space, MAX_OBJECTS)
+    normalizer = dataset_normalizer(dataset, layout.action_space, MAX_OBJECTS)
     raw = build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS)
     pairs, _ = with_handoff_normalized(raw, normalizer)
     train, val = pairs.split(0.1, task["seed"])

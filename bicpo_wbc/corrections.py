@@ -26,11 +26,11 @@ import numpy as np
 from bicpo_wbc.data import Episode, generate_episodes
 from bicpo_wbc.episodes import EXPERT_SECONDS, run_episode
 from bicpo_wbc.errors import BicpoError
-from bicpo_wbc.executor import ChunkRequest, RandomDelay
-from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
-from bicpo_wbc.sim import make_scene, sample_task
+from bicpo_wbc.runtime.bundle import Bundle, load_bundle
+from bicpo_wbc.runtime.executor import ChunkRequest, RandomDelay
+from bicpo_wbc.runtime.source import PolicySource, bundle_source, policy_ik_config
+from bicpo_wbc.sim import make_scene, sample_task, scene_observer
 from bicpo_wbc.sim.experts import make_expert
-from bicpo_wbc.train.bundle import Bundle, load_bundle
 from controllers.ik import ChunkIK
 
 
@@ -92,7 +92,7 @@ def correction_episode(bundle_path: str | Path, seed: int, takeover: int, suite:
     sources: list[TakeoverSource] = []
 
     def factory(scene, task, rng):
-        policy = bundle_source(bundle, scene, task.instruction, seed=seed)
+        policy = bundle_source(bundle, scene_observer(scene), scene.robot, task.instruction, seed=seed)
         sources.append(TakeoverSource(policy, lambda: make_expert(scene, task), takeover))
         return sources[-1]
 

@@ -32,10 +32,10 @@ import robots
 from bicpo_wbc.cli import non_negative_int, positive_int
 from bicpo_wbc.episodes import expert_factory, run_episode
 from bicpo_wbc.evaluate import POLICY_SECONDS, delay_schedule
-from bicpo_wbc.executor import ChunkRequest, FixedDelay
-from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
-from bicpo_wbc.sim import make_scene, sample_task
-from bicpo_wbc.train.bundle import Bundle, load_bundle
+from bicpo_wbc.runtime.bundle import Bundle, load_bundle
+from bicpo_wbc.runtime.executor import ChunkRequest, FixedDelay
+from bicpo_wbc.runtime.source import PolicySource, bundle_source, policy_ik_config
+from bicpo_wbc.sim import make_scene, sample_task, scene_observer
 from controllers.ik import ChunkIK, IKConfig
 from controllers.task_space import task_space_layout
 
@@ -121,7 +121,7 @@ def diagnose(bundle: Bundle, robot: str, *, episodes: int, seed: int = 0) -> Dia
         task = sample_task(scene, rng)
 
         def factory(scene, task, rng, i=i):
-            policy = bundle_source(bundle, scene, task.instruction, seed=i)
+            policy = bundle_source(bundle, scene_observer(scene), scene.robot, task.instruction, seed=i)
             return _Shadow(expert_factory()(scene, task, rng), policy, bundle, task.instruction, rows, positions)
 
         run_episode(scene, task, factory, expert_mapper, FixedDelay(4), bundle.layout.stride, POLICY_SECONDS[robot], rng)
@@ -141,7 +141,9 @@ def diagnose(bundle: Bundle, robot: str, *, episodes: int, seed: int = 0) -> Dia
             nearest[0] = min([nearest[0]] + [np.linalg.norm(scene.data.xpos[f].mean(0) - target) for f in fingers])
 
         result = run_episode(
-            scene, task, lambda scene, task, rng, i=i: bundle_source(bundle, scene, task.instruction, seed=seed * 100_003 + i),
+            scene, task,
+            lambda scene, task, rng, i=i: bundle_source(bundle, scene_observer(scene), scene.robot, task.instruction,
+                                                        seed=seed * 100_003 + i),
             mapper, delay_schedule("random", np.random.default_rng([seed, i, 1])), bundle.layout.stride,
             POLICY_SECONDS[robot], rng, on_cycle=measure,
         )  # fmt: skip

@@ -37,7 +37,7 @@ import numpy as np
 
 from bicpo_wbc.data import Episode
 from bicpo_wbc.errors import BicpoError
-from bicpo_wbc.executor import (
+from bicpo_wbc.runtime.executor import (
     AsyncExecutor,
     ChunkMapper,
     ChunkSource,
@@ -45,7 +45,7 @@ from bicpo_wbc.executor import (
     ExecutionLog,
     FixedDelay,
 )
-from bicpo_wbc.merging import Merge
+from bicpo_wbc.runtime.handoff_merge import Merge
 from bicpo_wbc.sim import (
     Scene,
     Task,

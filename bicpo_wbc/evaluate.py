@@ -1,9 +1,9 @@
 """Evaluation: fixed-seed episode sets in the asynchronous executor, with confidence intervals.
 
 A `Method` is a policy bundle plus an execution strategy (how a new chunk joins the queued
-commands, `bicpo_wbc.merging`), or the scripted expert (`expert_method`: the suite's planners
-that made the demonstrations, mapped with their own IK configuration; the upper bound of a
-table). Every method runs on the same episodes: episode i resets the
+commands, `bicpo_wbc.runtime.handoff_merge`), or the scripted expert (`expert_method`: the
+suite's planners that made the demonstrations, mapped with their own IK configuration; the upper
+bound of a table). Every method runs on the same episodes: episode i resets the
 suite's scene with seed (seed, i) and draws its instruction (or chain) from that state, so the
 methods face identical scenes and instructions. Per episode: success of each instruction, the
 chain depth reached, and the mean J_jump and J_trend of its handoffs (joint space, channel
@@ -47,14 +47,14 @@ import numpy as np
 from tqdm import tqdm
 
 from bicpo_wbc import stats
-from bicpo_wbc.costs import seam_ratios
 from bicpo_wbc.episodes import EpisodeResult, SourceFactory, expert_factory, run_episode
 from bicpo_wbc.errors import BicpoError
-from bicpo_wbc.executor import ChunkMapper, DelaySchedule, FixedDelay, RandomDelay
-from bicpo_wbc.merging import MERGES, Merge
-from bicpo_wbc.policy_source import bundle_source, policy_ik_config
-from bicpo_wbc.sim import Scene, make_scene, sample_chain, sample_task
-from bicpo_wbc.train.bundle import Bundle, load_bundle
+from bicpo_wbc.runtime.bundle import Bundle, load_bundle
+from bicpo_wbc.runtime.costs import seam_ratios
+from bicpo_wbc.runtime.executor import ChunkMapper, DelaySchedule, FixedDelay, RandomDelay
+from bicpo_wbc.runtime.handoff_merge import MERGES, Merge
+from bicpo_wbc.runtime.source import bundle_source, policy_ik_config
+from bicpo_wbc.sim import Scene, make_scene, sample_chain, sample_task, scene_observer
 from controllers.ik import ChunkIK, IKConfig
 
 #: Simulated time a policy gets per instruction, s.
@@ -131,7 +131,7 @@ class MethodResult:
 
     Per episode: `success` of each instruction, chain `depth`, the mean `jump` and `trend` of its
     handoffs, and of each handoff (H_i,) its J_jump (`handoff_jump`), J_trend (`handoff_trend`)
-    and seam ratio (`seam`, `bicpo_wbc.costs.seam_ratios`), rad^2 and dimensionless.
+    and seam ratio (`seam`, `bicpo_wbc.runtime.costs.seam_ratios`), rad^2 and dimensionless.
     """
 
     name: str
@@ -354,7 +354,9 @@ class _Bench:
         if self.bundle is None:
             return expert_factory()
         bundle = self.bundle
-        return lambda scene, task, rng: bundle_source(bundle, scene, task.instruction, seed=seed * 100_003 + episode)
+        return lambda scene, task, rng: bundle_source(
+            bundle, scene_observer(scene), scene.robot, task.instruction, seed=seed * 100_003 + episode
+        )
 
 
 @functools.lru_cache(maxsize=4)

@@ -43,8 +43,8 @@ from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_i
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
-from bicpo_wbc.train.batches import PROPRIO_KINDS
-from bicpo_wbc.train.bundle import load_bundle, save_bundle, save_derived
+from bicpo_wbc.runtime.bundle import load_bundle, save_bundle, save_derived
+from bicpo_wbc.runtime.features import PROPRIO_KINDS
 from bicpo_wbc.train.candidates import CandidateConfig
 from bicpo_wbc.train.imitation import ModelSize, train
 from policies.rtc import RTCConfig
@@ -238,7 +238,7 @@ def preference_stage(
     `sft_out` (None: no SFT). A report (request and pair counts, what the ranking dropped) goes
     to `<dpo_out>-dpo.json`; with no pair there is nothing to learn and no bundle is written.
     Returns the report."""
-    from bicpo_wbc.policy_source import policy_ik_config
+    from bicpo_wbc.runtime.source import policy_ik_config
     from bicpo_wbc.sim.observations import MAX_OBJECTS
     from bicpo_wbc.train.batches import build_pairs
     from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer, build_preference_pairs, record_requests

@@ -119,7 +119,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the main job; a bad value exits with argparse's usage line and status 2."""
     args = _parser().parse_args(argv)
-    from bicpo_wbc.train.bundle import BundleError
+    from bicpo_wbc.runtime.bundle import BundleError
 
     try:
         return _run(

@@ -6,8 +6,8 @@ Each control cycle the servo receives one joint target u_j (shape (n,)). From it
 T of it at servo rate. The stream velocity keeps a stream of targets moving instead of stopping at
 every target; it is capped so that the robot can still brake before a position limit.
 
-The rollout (`bicpo_wbc.rollout`) evaluates exactly these trajectories at t = T, so it predicts the
-servo's setpoints bit for bit.
+The rollout (`bicpo_wbc.runtime.rollout`) evaluates exactly these trajectories at t = T, so it
+predicts the servo's setpoints bit for bit.
 
 Never set Ruckig's intermediate waypoints here: the community edition sends them to a remote
 server. Ruckig also ignores position limits, and its free edition's `position_extrema` misses

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from bicpo_wbc.costs import continuation_costs
-from bicpo_wbc.executor import AsyncExecutor, RandomDelay
-from bicpo_wbc.rollout import HandoffRollout
-from bicpo_wbc.sim import all_tasks, make_scene
-from bicpo_wbc.train.batches import Normalizer, PairLayout
-from bicpo_wbc.train.bundle import Bundle
+from bicpo_wbc.runtime.bundle import Bundle
+from bicpo_wbc.runtime.costs import continuation_costs
+from bicpo_wbc.runtime.executor import AsyncExecutor, RandomDelay
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
+from bicpo_wbc.runtime.rollout import HandoffRollout
+from bicpo_wbc.sim import all_tasks, make_scene, scene_observer
 from bicpo_wbc.train.candidates import (
     CandidateConfig,
     CandidateError,
@@ -206,8 +206,8 @@ def test_recording_source_records_each_request_in_the_executor(panda, tokenizer,
     scene = make_scene("panda")
     scene.reset(np.random.default_rng(0))
     normalizer = tight_normalizer(panda)
-    source = RecordingSource(policy, scene, all_tasks(scene)[0].instruction, tokenizer, normalizer, layout, seed=3,
-                             episode=7)  # fmt: skip
+    source = RecordingSource(policy, scene_observer(scene), scene.robot, all_tasks(scene)[0].instruction, tokenizer,
+                             normalizer, layout, seed=3, episode=7)  # fmt: skip
     capture = _Capture(source)
     delays = RandomDelay((3, 4, 5), np.random.default_rng(0))
     AsyncExecutor(scene.servo, capture, ik.mapper("task"), delays, horizon=layout.stride).run(3 * layout.stride)

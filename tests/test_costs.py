@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bicpo_wbc.costs import CostError, continuation_costs, prefer
+from bicpo_wbc.runtime.costs import CostError, continuation_costs, prefer
 
 W = np.array([1.0, 4.0])
 OUTGOING = np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.1]])  # u_{r+k-2} = (0.1, 0), u_{r+k-1} = (0.2, 0.1)

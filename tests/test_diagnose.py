@@ -6,8 +6,8 @@ import torch
 
 import robots
 from bicpo_wbc.diagnose import diagnose, recolored, report
-from bicpo_wbc.train.batches import Normalizer, PairLayout
-from bicpo_wbc.train.bundle import Bundle
+from bicpo_wbc.runtime.bundle import Bundle
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 from controllers.task_space import task_space_chunk
 

@@ -10,8 +10,9 @@ import torch
 from torch import nn
 
 import robots
-from bicpo_wbc.train.batches import Frames, Normalizer, PairLayout, Pairs
-from bicpo_wbc.train.bundle import Bundle, load_bundle, save_bundle
+from bicpo_wbc.runtime.bundle import Bundle, load_bundle, save_bundle
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
+from bicpo_wbc.train.batches import Frames, Pairs
 from bicpo_wbc.train.candidates import (
     CandidateConfig,
     PreferencePairs,

@@ -41,7 +41,7 @@ def test_every_error_of_a_package_is_its_base(package):
 
 
 def test_the_bases_are_distinct_and_the_specific_errors_keep_their_builtin_kinds():
-    from bicpo_wbc.rollout import RolloutError
+    from bicpo_wbc.runtime.rollout import RolloutError
     from controllers.safety import InvalidChunkError
     from policies.bicpo_vla.config import BicpoConfigError
 

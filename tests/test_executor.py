@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bicpo_wbc.executor import AsyncExecutor, FixedDelay, RandomDelay, delay_cycles
+from bicpo_wbc.runtime.executor import AsyncExecutor, FixedDelay, RandomDelay, delay_cycles
 from controllers.servo import MujocoServo
 
 
@@ -164,7 +164,7 @@ def test_wallclock_mode_abandons_a_request_past_its_deadline(panda):
 
 
 def test_merge_strategies_by_hand():
-    from bicpo_wbc.merging import Blend, Replace, TemporalEnsemble
+    from bicpo_wbc.runtime.handoff_merge import Blend, Replace, TemporalEnsemble
 
     queued = np.array([[1.0], [1.0], [1.0]])
     new = np.array([[0.0], [0.0], [0.0], [0.0]])
@@ -186,7 +186,7 @@ def test_merge_strategies_by_hand():
 
 
 def test_blending_executes_the_convex_mix_over_the_overlap(panda):
-    from bicpo_wbc.merging import Blend
+    from bicpo_wbc.runtime.handoff_merge import Blend
 
     source = SineSource(panda, "request", horizon_length=16)
     servo = MujocoServo(panda)
@@ -209,7 +209,7 @@ class OffsetSource(SineSource):
 
 
 def test_blending_mixes_disagreeing_chunks_over_the_overlap_only(panda):
-    from bicpo_wbc.merging import Blend
+    from bicpo_wbc.runtime.handoff_merge import Blend
 
     source = OffsetSource(panda, "request", horizon_length=16)
     servo = MujocoServo(panda)

@@ -13,8 +13,8 @@ from bicpo_wbc.episodes import (
     run_episode,
     sample_task_of_kind,
 )
-from bicpo_wbc.executor import FixedDelay
-from bicpo_wbc.rollout import HandoffRollout
+from bicpo_wbc.runtime.executor import FixedDelay
+from bicpo_wbc.runtime.rollout import HandoffRollout
 from bicpo_wbc.sim.experts import ExpertConfig, ExpertError, make_expert
 from controllers.ik import ChunkIK, IKConfig
 from controllers.task_space import task_space_chunk

@@ -13,9 +13,9 @@ import robots
 from bicpo_wbc import pipeline
 from bicpo_wbc.data import load_dataset, write_dataset
 from bicpo_wbc.pipeline import ABLATIONS, PipelineConfig, preference_stage
+from bicpo_wbc.runtime.bundle import BundleError, load_bundle, save_bundle, save_derived
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.sim import make_scene
-from bicpo_wbc.train.batches import Normalizer, PairLayout
-from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle, save_derived
 from bicpo_wbc.train.candidates import CandidateConfig, PreferencePairs, RequestBuffer
 from bicpo_wbc.train.dpo import dpo_parameters
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from bicpo_wbc.rollout import HandoffRollout, RolloutError
+from bicpo_wbc.runtime.rollout import HandoffRollout, RolloutError
 from controllers.servo import MujocoServo
 from controllers.timing import ServoState
 from robots import mujoco_frame_pose

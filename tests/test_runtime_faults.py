@@ -10,7 +10,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from bicpo_wbc.executor import AsyncExecutor, FixedDelay
+from bicpo_wbc.runtime.executor import AsyncExecutor, FixedDelay
 from controllers.ik import ChunkIK
 from controllers.servo import MujocoServo
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bicpo_wbc import stats
-from bicpo_wbc.costs import CostError, seam_ratios, step_costs
+from bicpo_wbc.runtime.costs import CostError, seam_ratios, step_costs
 from bicpo_wbc.stats import StatsError
 
 

@@ -8,23 +8,21 @@ import pytest
 import torch
 
 from bicpo_wbc.data import load_dataset, write_dataset
-from bicpo_wbc.rollout import HandoffRollout
-from bicpo_wbc.sim import make_scene
-from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
-from bicpo_wbc.train.batches import (
+from bicpo_wbc.runtime.bundle import BundleError, load_bundle, save_bundle
+from bicpo_wbc.runtime.features import (
     INPUT_FIELDS,
     ROTATION_STD_FLOOR,
     STD_FLOOR,
     Normalizer,
     PairError,
     PairLayout,
-    build_pairs,
-    history_steps,
-    with_handoff_normalized,
 )
-from bicpo_wbc.train.bundle import BundleError, load_bundle, save_bundle
-from bicpo_wbc.train.referents import named_objects
+from bicpo_wbc.runtime.rollout import HandoffRollout
+from bicpo_wbc.sim import make_scene, scene_observer
+from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
+from bicpo_wbc.train.batches import build_pairs, dataset_normalizer, history_steps, with_handoff_normalized
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
+from bicpo_wbc.train.referents import named_objects
 from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
 from recorded import moving_episode
@@ -111,7 +109,7 @@ def eager_pairs(dataset, robot, tokenizer, normalizer, layout, request_stride, n
 def test_batches_gathered_from_frames_equal_the_pairs_built_one_by_one(
     dataset, panda, alignment, proprio, request_stride, labelled_from
 ):
-    tokenizer, normalizer = suite_tokenizer("panda"), Normalizer.from_dataset(dataset, "task", MAX_OBJECTS)
+    tokenizer, normalizer = suite_tokenizer("panda"), dataset_normalizer(dataset, "task", MAX_OBJECTS)
     normalizer = dataclasses.replace(normalizer, handoff_mean=np.full(48, 0.1), handoff_std=np.full(48, 2.0))
     episodes = (dataset.episodes[0], dataclasses.replace(dataset.episodes[1], labelled_from=labelled_from))
     data = dataclasses.replace(dataset, episodes=episodes)
@@ -154,7 +152,7 @@ def test_pose_proprio_is_the_position_and_its_normalized_forward_kinematics(data
 
 
 def test_object_tokens_normalize_over_the_real_rows_and_padding_stays_zero(dataset, panda):
-    normalizer = Normalizer.from_dataset(dataset, "task", MAX_OBJECTS)
+    normalizer = dataset_normalizer(dataset, "task", MAX_OBJECTS)
     tokens = np.concatenate([e.objects.reshape(-1, TOKEN_DIM) for e in dataset.episodes]).astype(np.float64)
     real = tokens[np.any(tokens != 0, axis=1)]
     assert len(real) < len(tokens)  # the suite pads its scenes' objects to MAX_OBJECTS rows
@@ -172,11 +170,11 @@ def test_object_tokens_normalize_over_the_real_rows_and_padding_stays_zero(datas
     red_block = make_scene("panda").object_names.index("red_block")  # referents read the raw tokens
     assert (pairs.referents[:, 0] == red_block).all()
     with pytest.raises(PairError, match="no object rows"):
-        Normalizer.from_dataset(dataclasses.replace(dataset, episodes=()), "task", MAX_OBJECTS)
+        dataset_normalizer(dataclasses.replace(dataset, episodes=()), "task", MAX_OBJECTS)
 
 
 def test_normalizer_json_round_trip_and_older_bundles_keep_raw_object_tokens(dataset):
-    normalizer = Normalizer.from_dataset(dataset, "task", MAX_OBJECTS)
+    normalizer = dataset_normalizer(dataset, "task", MAX_OBJECTS)
     again = Normalizer.from_json(normalizer.to_json())
     for field in dataclasses.fields(Normalizer):
         np.testing.assert_array_equal(getattr(again, field.name), getattr(normalizer, field.name))
@@ -264,10 +262,10 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
     """A policy run in the executor, recorded as a demonstration: the batch the source built at
     each request equals the training pair of that request cycle (history, masks, handoff)."""
     from bicpo_wbc.episodes import run_episode
-    from bicpo_wbc.executor import FixedDelay
-    from bicpo_wbc.policy_source import bundle_source, policy_ik_config
+    from bicpo_wbc.runtime.bundle import Bundle
+    from bicpo_wbc.runtime.executor import FixedDelay
+    from bicpo_wbc.runtime.source import bundle_source, policy_ik_config
     from bicpo_wbc.sim import sample_task
-    from bicpo_wbc.train.bundle import Bundle
     from bicpo_wbc.train.candidates import RecordingSource
     from controllers.ik import ChunkIK
 
@@ -292,7 +290,8 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
             return super().__call__(request)
 
     def factory(scene, task, rng):
-        sources.append(bundle_source(bundle, scene, task.instruction, source_class=Remembering))
+        observe = scene_observer(scene)
+        sources.append(bundle_source(bundle, observe, scene.robot, task.instruction, source_class=Remembering))
         return sources[-1]
 
     mapper = ChunkIK(panda, policy_ik_config("panda")).mapper("task", accept_infeasible=True)
@@ -309,7 +308,9 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
             atol = 1e-4 if name == "proprio" else 1e-5
             np.testing.assert_allclose(getattr(requests, name)[j], arrays[name][cycle], atol=atol, err_msg=name)
         np.testing.assert_allclose(requests.handoff[j], pairs.handoff[cycle], atol=1e-5)
-    silent = bundle_source(dataclasses.replace(bundle, handoff_active=False), scene, task.instruction)
+    silent = bundle_source(
+        dataclasses.replace(bundle, handoff_active=False), scene_observer(scene), scene.robot, task.instruction
+    )
     assert not np.allclose(normalizer.handoff(np.zeros(6 * n)), 0.0)  # zero features do not normalize to zero
     assert requests_seen and not silent.batch(requests_seen[-1]).handoff.any()  # trained without them: zeros
 
@@ -369,7 +370,7 @@ def test_continued_training_starts_from_the_bundle_and_keeps_its_normalization(d
     other = load_dataset(write_dataset(tmp_path / "other", [moving_episode(scene, s, cycles=50) for s in (5, 6)],
                                        robot="panda", fps=20.0))  # fmt: skip
     before = load_bundle(source, robot="panda")
-    fresh_stats = Normalizer.from_dataset(other, before.layout.action_space, MAX_OBJECTS)
+    fresh_stats = dataset_normalizer(other, before.layout.action_space, MAX_OBJECTS)
     assert not np.allclose(fresh_stats.action_mean, before.normalizer.action_mean)
 
     continued = {}

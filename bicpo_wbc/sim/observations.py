@@ -1,4 +1,5 @@
-"""Observations: the robot's proprioception and object-centric tokens, optionally RGB frames.
+"""Observations of a scene: the robot's proprioception and object-centric tokens, optionally RGB
+frames, as the runtime's `Observation`; `scene_observer` is a policy source's observation function.
 
 Object token layout (float64, TOKEN_DIM = 24 entries per object, world frame):
 
@@ -14,11 +15,12 @@ Tokens are in the scene's object order (`scene.object_names`) and padded with ze
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
 
 import mujoco
 import numpy as np
 
+from bicpo_wbc.runtime.observation import Observation, Observer
 from bicpo_wbc.sim.errors import SceneError
 from bicpo_wbc.sim.objects import CATEGORIES, COLORS
 from bicpo_wbc.sim.render import SceneRenderer
@@ -40,31 +42,6 @@ MAX_OBJECTS = 8
 
 _COLOR_INDEX = {c: i for i, c in enumerate(COLORS)}
 _CATEGORY_INDEX = {c: i for i, c in enumerate(CATEGORIES)}
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What a policy sees at one instant (n channels, e end effectors, g grippers, N token rows).
-
-    Attributes:
-        time: simulation time, s.
-        q: (n,) measured channel positions (rad; grippers m per finger).
-        v: (n,) measured channel velocities (rad/s; m/s).
-        gripper: (g,) measured opening of each gripper, m per finger (its channel of q).
-        ee_pose: (e, 7) end-effector poses: position (m), then quaternion (w, x, y, z).
-        objects: (N, TOKEN_DIM) object tokens (layout: TOKEN_LAYOUT).
-        object_mask: (N,) bool, True where a row holds an object.
-        images: (c, H, W, 3) uint8 RGB frames of the renderer's cameras, or None.
-    """
-
-    time: float
-    q: np.ndarray
-    v: np.ndarray
-    gripper: np.ndarray
-    ee_pose: np.ndarray
-    objects: np.ndarray
-    object_mask: np.ndarray
-    images: np.ndarray | None = None
 
 
 def object_tokens(scene: Scene, max_objects: int = MAX_OBJECTS) -> tuple[np.ndarray, np.ndarray]:
@@ -105,13 +82,19 @@ def observe(scene: Scene, renderer: SceneRenderer | None = None, max_objects: in
         mujoco.mju_mat2Quat(row[3:], pose[:3, :3].ravel())
     tokens, mask = object_tokens(scene, max_objects)
     return Observation(
-        time=float(scene.data.time),
         q=q,
         v=v,
-        gripper=q[[g.channel for g in scene.grippers]],
-        ee_pose=ee_pose,
         objects=tokens,
         object_mask=mask,
+        time=float(scene.data.time),
+        gripper=q[[g.channel for g in scene.grippers]],
+        ee_pose=ee_pose,
         images=None if renderer is None else renderer.render_all(),
     )
+
+
+def scene_observer(scene: Scene, renderer: SceneRenderer | None = None, max_objects: int = MAX_OBJECTS) -> Observer:
+    """The observation function `() -> Observation` of a scene (`observe` with these arguments),
+    what `bicpo_wbc.runtime.source.PolicySource` calls at every request."""
+    return functools.partial(observe, scene, renderer, max_objects)
 

@@ -29,13 +29,13 @@ import numpy as np
 import safetensors.numpy
 import torch
 
-from bicpo_wbc.costs import continuation_costs, prefer
 from bicpo_wbc.errors import BicpoError
-from bicpo_wbc.executor import AsyncExecutor, ChunkRequest, RandomDelay
-from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
-from bicpo_wbc.sim import make_scene, sample_task
-from bicpo_wbc.train.batches import INPUT_FIELDS, Normalizer
-from bicpo_wbc.train.bundle import Bundle
+from bicpo_wbc.runtime.bundle import Bundle
+from bicpo_wbc.runtime.costs import continuation_costs, prefer
+from bicpo_wbc.runtime.executor import AsyncExecutor, ChunkRequest, RandomDelay
+from bicpo_wbc.runtime.features import INPUT_FIELDS, Normalizer
+from bicpo_wbc.runtime.source import PolicySource, bundle_source, policy_ik_config
+from bicpo_wbc.sim import make_scene, sample_task, scene_observer
 from controllers.ik import ChunkIK
 from controllers.safety import Clamp, InvalidChunkError, InvalidSeedError
 from policies.base import ChunkPolicy, PolicyBatch
@@ -238,7 +238,7 @@ def record_requests(
         scene.reset(rng)
         task = sample_task(scene, rng)
         source = bundle_source(
-            bundle, scene, task.instruction, seed=_seed(seed, _EPISODE_STREAM, episode),
+            bundle, scene_observer(scene), scene.robot, task.instruction, seed=_seed(seed, _EPISODE_STREAM, episode),
             source_class=RecordingSource, episode=episode,
         )
         delay = RandomDelay(tuple(delays), rng)

@@ -27,10 +27,11 @@ import torch
 import robots
 from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_int
 from bicpo_wbc.data import load_dataset
+from bicpo_wbc.runtime.bundle import load_bundle, save_bundle
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.sim import all_tasks, make_scene
 from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
-from bicpo_wbc.train.batches import Normalizer, PairLayout, Pairs, build_pairs, with_handoff_normalized
-from bicpo_wbc.train.bundle import load_bundle, save_bundle
+from bicpo_wbc.train.batches import Pairs, build_pairs, dataset_normalizer, with_handoff_normalized
 from policies.bicpo_vla import BicpoConfig, BicpoVLA
 from policies.encoders import WordTokenizer
 from policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
@@ -131,7 +132,7 @@ def demonstration_pairs(
         raise ValueError(f"{data}: demonstrations of robot {dataset.robot!r}, not {robot.spec.name!r}")
     if normalizer is not None:
         return build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS), normalizer
-    normalizer = Normalizer.from_dataset(dataset, layout.action_space, MAX_OBJECTS)
+    normalizer = dataset_normalizer(dataset, layout.action_space, MAX_OBJECTS)
     return with_handoff_normalized(build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS),
                                    normalizer)  # fmt: skip
 

@@ -10,8 +10,9 @@ class HandoffProjector(nn.Module):
     """g_k = P_psi([LN(h_{r+k}); LN(dh)]) (eq:handoff).
 
     Input: the rolled handoff features (B, 6n) = [h_{r+k}; dh], each half h = [q; v; a] of 3n
-    (what `bicpo_wbc.rollout.HandoffBatch.features` returns). Output g_k (B, d). The halves are
-    normalized separately so that the small displacement dh is not drowned by the absolute state.
+    (what `bicpo_wbc.runtime.rollout.HandoffBatch.features` returns). Output g_k (B, d). The
+    halves are normalized separately so that the small displacement dh is not drowned by the
+    absolute state.
     """
 
     def __init__(self, n_channels: int, d_model: int):

@@ -31,9 +31,9 @@ from typing import Callable, Literal, Protocol
 
 import numpy as np
 
-from bicpo_wbc.costs import continuation_costs
-from bicpo_wbc.merging import Merge, Replace
-from bicpo_wbc.rollout import HandoffRollout, HandoffState
+from bicpo_wbc.runtime.costs import continuation_costs
+from bicpo_wbc.runtime.handoff_merge import Merge, Replace
+from bicpo_wbc.runtime.rollout import HandoffRollout, HandoffState
 from controllers.interface import RobotInterface
 from controllers.timing import ServoState
 
@@ -227,7 +227,7 @@ class AsyncExecutor:
         horizon: s, control cycles between requests (>= 1).
         on_cycle: called after every executed cycle with the cycle index (to check a task
             predicate or record observations); a true return value ends the run there.
-        merge: how the new targets join the queued ones at the handoff (bicpo_wbc.merging);
+        merge: how the new targets join the queued ones at the handoff (bicpo_wbc.runtime.handoff_merge);
             default Replace.
         history_window: how many of the last executed commands a request carries.
     """

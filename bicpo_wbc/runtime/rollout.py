@@ -16,11 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bicpo_wbc.errors import BicpoError
 from controllers.errors import real_array
 from controllers.timing import POSITION_SLACK, JointTiming, ServoState
 from robots.model import Robot
-
-from bicpo_wbc.errors import BicpoError
 
 
 class RolloutError(BicpoError, ValueError):

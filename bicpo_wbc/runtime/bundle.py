@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from bicpo_wbc.errors import BicpoError
-from bicpo_wbc.train.batches import Normalizer, PairLayout
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from policies.base import ChunkPolicy
 from policies.bicpo_vla import BicpoVLA
 from policies.encoders import WordTokenizer

@@ -1,9 +1,11 @@
-"""A trained ChunkPolicy as the executor's chunk source.
+"""A trained ChunkPolicy as the executor's chunk source, on a simulated or a real arm.
 
-At each request the source observes the scene, keeps the last T observations (one per request,
-so the executor's horizon s must equal the layout's history stride), builds a one-request
-PolicyBatch exactly as `bicpo_wbc.train.batches` builds training pairs, samples a chunk and
-returns it de-normalized in the layout's action space (numpy float64, (H, d_a)).
+At each request the source calls its observation function (`() -> Observation`: in the lab
+`bicpo_wbc.sim.observations.scene_observer(scene)`, on a robot the arm's state and the
+perception's object tokens), keeps the last T observations (one per request, so the executor's
+horizon s must equal the layout's history stride), builds a one-request PolicyBatch exactly as
+`bicpo_wbc.train.batches` builds training pairs (same `bicpo_wbc.runtime.features`), samples a
+chunk and returns it de-normalized in the layout's action space (numpy float64, (H, d_a)).
 """
 
 from __future__ import annotations
@@ -14,14 +16,15 @@ import numpy as np
 import torch
 
 import robots
-from bicpo_wbc.executor import ChunkRequest
-from bicpo_wbc.sim.observations import observe
-from bicpo_wbc.sim.scenes import Scene
-from bicpo_wbc.train.batches import Normalizer, PairLayout
+from bicpo_wbc.runtime.bundle import Bundle, BundleError
+from bicpo_wbc.runtime.executor import ChunkRequest
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
+from bicpo_wbc.runtime.observation import Observation, ObservationError, Observer
 from controllers.ik import IKConfig
 from controllers.task_space import task_space_chunk
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.encoders import WordTokenizer
+from robots.model import Robot
 
 
 #: Tracking tolerances of the safety layer for a learned policy's chunks (m, rad): its waypoints
@@ -42,11 +45,12 @@ def policy_ik_config(suite: str) -> IKConfig:
 
 
 class PolicySource:
-    """Chunks from a policy for one instruction in one scene.
+    """Chunks from a policy for one instruction on one robot.
 
     Args:
         policy: the trained policy (put in eval mode here).
-        scene: the scene it acts in (observed at every request).
+        observe: the observation function, called once per request.
+        robot: the robot it acts on (its kinematics map joint commands to task space).
         instruction: the instruction text.
         tokenizer, normalizer, layout: as used in training.
         seed: seeds the sampling noise.
@@ -57,7 +61,8 @@ class PolicySource:
     def __init__(
         self,
         policy: ChunkPolicy,
-        scene: Scene,
+        observe: Observer,
+        robot: Robot,
         instruction: str,
         tokenizer: WordTokenizer,
         normalizer: Normalizer,
@@ -67,8 +72,8 @@ class PolicySource:
         handoff_active: bool = True,
     ):
         self.policy = policy.eval()
-        self.scene = scene
-        self.robot = scene.robot
+        self.observe = observe
+        self.robot = robot
         self.layout = layout
         self.alignment = layout.alignment
         self.normalizer = normalizer
@@ -83,9 +88,24 @@ class PolicySource:
         actions = task_space_chunk(self.robot, joints) if self.layout.action_space == "task" else joints
         return self.normalizer.actions(actions)
 
+    def _observation(self) -> Observation:
+        """The observation now, its shapes checked.
+
+        Raises:
+            ObservationError: q or v is not (n,), objects not (N, d_v), object_mask not (N,).
+        """
+        obs = self.observe()
+        n, name = self.robot.spec.n, self.robot.spec.name
+        q, v, objects, mask = (np.asarray(x) for x in (obs.q, obs.v, obs.objects, obs.object_mask))
+        if q.shape != (n,) or v.shape != (n,):
+            raise ObservationError(f"q {q.shape} and v {v.shape}: expected ({n},) each, the {name}'s channels")
+        if objects.ndim != 2 or mask.shape != objects.shape[:1]:
+            raise ObservationError(f"objects {objects.shape} and object_mask {mask.shape}: expected (N, d_v) and (N,)")
+        return obs
+
     def batch(self, request: ChunkRequest) -> PolicyBatch:
-        """Observe the scene, extend the history, and build the one-request PolicyBatch."""
-        obs = observe(self.scene)
+        """Observe, extend the history, and build the one-request PolicyBatch."""
+        obs = self._observation()
         proprio = self.layout.proprio_features(np.concatenate([obs.q, obs.v])[None], self.normalizer, self.robot)[0]
         objects = self.normalizer.objects(obs.objects, obs.object_mask)
         self._history.append((objects, obs.object_mask, proprio, request.state.command))
@@ -118,13 +138,27 @@ class PolicySource:
 
 
 def bundle_source(
-    bundle, scene: Scene, instruction: str, *, seed: int = 0, source_class: type = PolicySource, **kwargs
+    bundle: Bundle,
+    observe: Observer,
+    robot: Robot,
+    instruction: str,
+    *,
+    seed: int = 0,
+    source_class: type = PolicySource,
+    **kwargs,
 ) -> PolicySource:
-    """The PolicySource (or a subclass's, with its extra keyword arguments) of a loaded
-    `bicpo_wbc.train.bundle.Bundle`."""
+    """The PolicySource (or a subclass's, with its extra keyword arguments) of a loaded bundle,
+    observing with `observe` on `robot`.
+
+    Raises:
+        BundleError: the bundle was built for another robot.
+    """
+    if bundle.robot != robot.spec.name:
+        raise BundleError(f"a bundle for robot {bundle.robot!r} cannot drive the {robot.spec.name!r}")
     return source_class(
         bundle.policy,
-        scene,
+        observe,
+        robot,
         instruction,
         bundle.tokenizer,
         bundle.normalizer,
