@@ -14,7 +14,7 @@ a_0 is scored against the request's last two outgoing commands:
 
     J_jump, J_trend      eq:preference_cost, rad^2 with the robot's channel scales
     seam ratio           J_jump over the mean same-W step cost of the chunk's own targets
-                         (1.0: the seam is as smooth as the chunk, `bicpo_wbc.costs.seam_ratios`)
+                         (1.0: the seam is as smooth as the chunk, `bicpo_wbc.runtime.costs.seam_ratios`)
 
 A request's cost is the mean over its valid samples. The comparison keeps the requests where
 both policies have a valid sample and reports the ratio of the tuned policy's mean cost over the
@@ -40,11 +40,11 @@ import torch
 import robots
 from bicpo_wbc import stats
 from bicpo_wbc.cli import positive_int
-from bicpo_wbc.costs import continuation_costs, step_costs
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.evaluate import CATASTROPHIC_JUMP, POLICY_SECONDS, seed_set
-from bicpo_wbc.policy_source import policy_ik_config
-from bicpo_wbc.train.bundle import load_bundle
+from bicpo_wbc.runtime.bundle import load_bundle
+from bicpo_wbc.runtime.costs import continuation_costs, step_costs
+from bicpo_wbc.runtime.source import policy_ik_config
 from bicpo_wbc.train.candidates import (
     PreferencePairs,
     RequestBuffer,

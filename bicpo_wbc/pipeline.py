@@ -43,8 +43,8 @@ from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_i
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
-from bicpo_wbc.train.batches import PROPRIO_KINDS
-from bicpo_wbc.train.bundle import load_bundle, save_bundle, save_derived
+from bicpo_wbc.runtime.bundle import load_bundle, save_bundle, save_derived
+from bicpo_wbc.runtime.features import PROPRIO_KINDS
 from bicpo_wbc.train.candidates import CandidateConfig
 from bicpo_wbc.train.imitation import ModelSize, train
 from policies.rtc import RTCConfig
@@ -279,7 +279,7 @@ def preference_data(bundle, work: Path, *, episodes: int, seed: int, candidates:
     part starting at episode e is seeded (seed, e).
     """
     from bicpo_wbc.evaluate import POLICY_SECONDS, seed_set
-    from bicpo_wbc.policy_source import policy_ik_config
+    from bicpo_wbc.runtime.source import policy_ik_config
     from bicpo_wbc.train.candidates import (
         PreferencePairs,
         RequestBuffer,

@@ -10,8 +10,9 @@ import torch
 from torch import nn
 
 import robots
-from bicpo_wbc.train.batches import Frames, Normalizer, PairLayout, Pairs
-from bicpo_wbc.train.bundle import Bundle, load_bundle, save_bundle
+from bicpo_wbc.runtime.bundle import Bundle, load_bundle, save_bundle
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
+from bicpo_wbc.train.batches import Frames, Pairs
 from bicpo_wbc.train.candidates import (
     CandidateConfig,
     PreferencePairs,
@@ -35,7 +36,8 @@ from bicpo_wbc.train.dpo import (
     train_sft,
 )
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
-from controllers.ik import ChunkIK, task_space_chunk
+from controllers.ik import ChunkIK
+from controllers.task_space import task_space_chunk
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.rtc import RTCConfig, RTCSampler
 

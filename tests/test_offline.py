@@ -17,8 +17,8 @@ from bicpo_wbc.offline import (
     score_requests,
     seam_ratio,
 )
+from bicpo_wbc.runtime.features import PairLayout
 from bicpo_wbc.train.candidates import CandidateConfig, build_preference_pairs
-from bicpo_wbc.train.batches import PairLayout
 from bicpo_wbc.train.imitation import make_policy
 from controllers.ik import ChunkIK
 from test_candidates import TINY, synthetic_requests, tight_normalizer

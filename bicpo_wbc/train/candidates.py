@@ -31,14 +31,14 @@ import numpy as np
 import safetensors.numpy
 import torch
 
-from bicpo_wbc.costs import continuation_costs, prefer
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.episodes import run_episode
-from bicpo_wbc.executor import ChunkRequest, RandomDelay
-from bicpo_wbc.policy_source import PolicySource, bundle_source, policy_ik_config
-from bicpo_wbc.sim import make_scene, sample_task
-from bicpo_wbc.train.batches import INPUT_FIELDS, Normalizer
-from bicpo_wbc.train.bundle import Bundle
+from bicpo_wbc.runtime.bundle import Bundle
+from bicpo_wbc.runtime.costs import continuation_costs, prefer
+from bicpo_wbc.runtime.executor import ChunkRequest, RandomDelay
+from bicpo_wbc.runtime.features import INPUT_FIELDS, Normalizer
+from bicpo_wbc.runtime.source import PolicySource, bundle_source, policy_ik_config
+from bicpo_wbc.sim import make_scene, sample_task, scene_observer
 from controllers.ik import ChunkIK
 from controllers.safety import Clamp, InvalidChunkError, InvalidSeedError
 from policies.base import ChunkPolicy, PolicyBatch
@@ -258,8 +258,9 @@ def record_requests(
         sources: list[RecordingSource] = []
 
         def factory(scene, task, rng, episode=episode):
-            sources.append(bundle_source(bundle, scene, task.instruction, seed=_seed(seed, _EPISODE_STREAM, episode),
-                                         source_class=RecordingSource, episode=episode))  # fmt: skip
+            sources.append(bundle_source(bundle, scene_observer(scene), scene.robot, task.instruction,
+                                         seed=_seed(seed, _EPISODE_STREAM, episode), source_class=RecordingSource,
+                                         episode=episode))  # fmt: skip
             return sources[-1]
 
         delay = RandomDelay(tuple(delays), np.random.default_rng([seed, episode, 1]))

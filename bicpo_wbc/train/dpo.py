@@ -407,7 +407,7 @@ def train_dpo(
     copy of itself taken here; returns it. `replay_pairs` are demonstration pairs for L_replay
     (None only with lambda_replay = 0); config.lambda_plus None is the pairs' support_weight;
     `on_step(step, terms)` sees every step's LossTerms. Save the result with
-    bicpo_wbc.train.bundle.save_bundle."""
+    bicpo_wbc.runtime.bundle.save_bundle."""
     reference = frozen_reference(policy)
     if config.lambda_plus is None and len(pairs):
         config = dataclasses.replace(config, lambda_plus=support_weight(pairs.confidence, config.beta))

@@ -27,10 +27,11 @@ import torch
 import robots
 from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_int
 from bicpo_wbc.data import load_dataset
+from bicpo_wbc.runtime.bundle import load_bundle, save_bundle
+from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.sim import all_tasks, make_scene
 from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
-from bicpo_wbc.train.batches import Normalizer, PairLayout, Pairs, build_pairs, with_handoff_normalized
-from bicpo_wbc.train.bundle import load_bundle, save_bundle
+from bicpo_wbc.train.batches import Pairs, build_pairs, dataset_normalizer, with_handoff_normalized
 from policies.bicpo_vla import BicpoConfig, BicpoVLA
 from policies.encoders import WordTokenizer
 from policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
@@ -72,7 +73,7 @@ def make_policy(
     BicpoConfig fields (the ablation switches, e.g. {"use_haar": False}), BICPO-VLA only."""
     if variant and kind != "bicpo":
         raise ValueError(f"variant {variant} given for a {kind!r} policy; only BICPO-VLA has ablation switches")
-    from controllers.ik import task_space_layout
+    from controllers.task_space import task_space_layout
 
     d_a = task_space_layout(robot.spec).dim if layout.action_space == "task" else robot.spec.n
     n = robot.spec.n
@@ -131,7 +132,7 @@ def demonstration_pairs(
         raise ValueError(f"{data}: demonstrations of robot {dataset.robot!r}, not {robot.spec.name!r}")
     if normalizer is not None:
         return build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS), normalizer
-    normalizer = Normalizer.from_dataset(dataset, layout.action_space, MAX_OBJECTS)
+    normalizer = dataset_normalizer(dataset, layout.action_space, MAX_OBJECTS)
     return with_handoff_normalized(build_pairs(dataset, robot, tokenizer, normalizer, layout, n_objects=MAX_OBJECTS),
                                    normalizer)  # fmt: skip
 
