@@ -905,7 +905,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--aloha-bundles", type=Path, default=packaged / "aloha", help="bundles of table 5")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument(
-        "--seeds", default="test", choices=sorted(SEED_SETS),
+        "--seeds", default="test", choices=("dev", "test"),
         help="the episode set: dev for every choice of hyperparameter, test (default) for the reported tables",
     )  # fmt: skip
     parser.add_argument("--tables", default="1,2,3,4,5", help="comma-separated table numbers, 1 to 5")

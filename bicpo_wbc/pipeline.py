@@ -83,11 +83,8 @@ class Budget:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Budgets of the pipeline (the defaults are the rounds and budgets of the shipped Panda
-    bundles; the shipped BICPO-VLA imitation policy then trained 24000 steps more, in three
-    continuations at 3e-4 (`bicpo_wbc.train.imitation.continue_training`), the last on rounds
-    recorded again with the current expert, and the shipped hosts were trained before the
-    third round: docs/RESULTS.md).
+    """Budgets of the pipeline (the rounds and budgets the shipped Panda bundles started from;
+    how they were grown further is in docs/NOTES.md).
 
     Attributes:
         demonstrations: scripted-expert episodes attempted (failed ones are dropped).

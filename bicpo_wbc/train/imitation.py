@@ -39,10 +39,8 @@ from policies.legato import LegatoConfig, LegatoPolicy
 from policies.trainer import Trainer, TrainerConfig
 
 
-#: Euler steps at inference of the BICPO-VLA policies trained here (BicpoConfig.sampling_steps).
-#: The paper's single step (two expert evaluations) left the shipped Panda policies 6-11 of 60
-#: successes short of two steps (docs/RESULTS.md, "Two Euler steps"); more than two steps did not
-#: add more.
+#: Euler steps at inference of the BICPO-VLA policies trained here (BicpoConfig.sampling_steps):
+#: two, not the paper's one (docs/NOTES.md, "Two Euler steps").
 SAMPLING_STEPS = 2
 
 
@@ -301,7 +299,7 @@ def continue_training(
     if bundle.kind != "bicpo":
         raise ValueError(f"{source}: a {bundle.kind!r} bundle; continue_training continues BICPO-VLA")
     if bundle.normalizer.handoff_mean is None:
-        raise ValueError(f"{source}: its normalizer has no handoff statistics (a bundle of older code)")
+        raise ValueError(f"{source}: its normalizer has no handoff statistics to keep")
     torch.manual_seed(seed)
     pairs, _ = demonstration_pairs(data, robots.load_robot(robot_name), bundle.tokenizer, bundle.layout,
                                    bundle.normalizer)  # fmt: skip
