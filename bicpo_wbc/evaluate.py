@@ -24,7 +24,7 @@ episode sets of SEED_SETS: dev for choices, test, the default, for the reported 
 of the Euler steps its config names; `--workers 2` runs the episodes in two processes.
 
 Parallel episodes: with `workers` > 1 every episode of every row is one job for a pool of
-worker processes (`_worker_context`), each with torch on one thread; a job is a picklable `_EpisodeJob` and its
+worker processes (`worker_context`), each with torch on one thread; a job is a picklable `_EpisodeJob` and its
 result depends on nothing but the job (the scene is reset from the episode's seed, the policy
 source and the delay schedule get generators of their own), so the results, put back in episode
 order, are those of `workers=1`, number for number.
@@ -303,7 +303,7 @@ def evaluate_settings(
             finally:
                 _workbench.cache_clear()
     else:
-        pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=_worker_context(), initializer=single_threaded)
+        pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=worker_context(), initializer=single_threaded)
         try:
             outcomes = list(bar(pool.map(_run_job, jobs)))
         finally:  # an episode that raised cancels the episodes not yet started
@@ -328,7 +328,7 @@ def evaluate_settings(
     return results
 
 
-def _worker_context() -> multiprocessing.context.BaseContext:
+def worker_context() -> multiprocessing.context.BaseContext:
     """How worker processes start: forked from a fresh server process that imported this module
     once ("forkserver"; each worker then starts without importing torch, MuJoCo and Pinocchio
     again), or "spawn" where the platform has no forkserver. Neither forks this process, whose

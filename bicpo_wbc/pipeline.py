@@ -33,6 +33,7 @@ import functools
 import json
 import shutil
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -242,7 +243,8 @@ def preference_stage(
     from bicpo_wbc.train.dpo import DPOConfig, train_dpo, train_sft
 
     bundle = load_bundle(reference, robot=robot)
-    requests, pairs = preference_data(bundle, work, episodes=config.dpo_episodes, seed=seed, candidates=config.candidates)
+    requests, pairs = preference_data(reference, robot, work, episodes=config.dpo_episodes, seed=seed,
+                                      candidates=config.candidates, workers=config.workers)  # fmt: skip
     report = {"reference": reference.name, "requests": len(requests), "pairs": len(pairs), "ranking": pairs.meta}
     dpo_out.parent.mkdir(parents=True, exist_ok=True)
     (dpo_out.parent / f"{dpo_out.name}-dpo.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
@@ -266,43 +268,69 @@ def preference_stage(
 PREFERENCE_PART = 20
 
 
-def preference_data(bundle, work: Path, *, episodes: int, seed: int, candidates: CandidateConfig):
-    """The requests and same-condition preference pairs of a reference bundle, recorded in parts
-    of PREFERENCE_PART episodes under `work/part-XXXX/` (requests and pairs each), so that an
-    interrupted stage resumes at its first missing part; returns their concatenation.
+@dataclass(frozen=True)
+class _PreferencePart:
+    """One part of a preference data set: `count` episodes from `first`, into `folder`."""
+
+    reference: Path
+    robot: str
+    folder: Path
+    first: int
+    count: int
+    seed: int
+    candidates: CandidateConfig
+
+
+def _record_part(part: _PreferencePart) -> Path:
+    """Record a part's requests, rank their candidates, write both into part.folder (module
+    level, so that worker processes can run it)."""
+    from bicpo_wbc.evaluate import POLICY_SECONDS, seed_set
+    from bicpo_wbc.runtime.source import policy_ik_config
+    from bicpo_wbc.train.candidates import build_preference_pairs, record_requests
+    from controllers.ik import ChunkIK
+
+    bundle = load_bundle(part.reference, robot=part.robot)
+    ik = ChunkIK(robots.load_robot(part.robot), policy_ik_config(part.robot))
+    requests = record_requests(bundle, episodes=part.count, max_seconds=POLICY_SECONDS[part.robot],
+                               seed=seed_set("preference") + part.seed, first=part.first)  # fmt: skip
+    noise = int(np.random.SeedSequence([part.seed, part.first]).generate_state(1)[0])
+    pairs = build_preference_pairs(bundle.policy, requests, ik, bundle.normalizer,
+                                   dataclasses.replace(part.candidates, seed=noise))  # fmt: skip
+    requests.save(part.folder / "requests")
+    pairs.save(part.folder / "pairs")
+    return part.folder
+
+
+def preference_data(
+    reference: Path, robot: str, work: Path, *, episodes: int, seed: int, candidates: CandidateConfig, workers: int = 1
+):  # fmt: skip
+    """The requests and same-condition preference pairs of the reference bundle at `reference`,
+    recorded in parts of PREFERENCE_PART episodes under `work/part-XXXX/` (requests and pairs
+    each; missing parts in `workers` processes, torch on one thread each), so that an
+    interrupted stage resumes at its missing parts; returns their concatenation in order
+    (`join_parts`), the same for any `workers`.
 
     Episode e is the full-length run of the evaluation's episode e of the set "preference"
     plus `seed` (`record_requests`, `bicpo_wbc.evaluate.SEED_SETS`); the candidate noise of the
     part starting at episode e is seeded (seed, e).
     """
-    from bicpo_wbc.evaluate import POLICY_SECONDS, seed_set
-    from bicpo_wbc.runtime.source import policy_ik_config
-    from bicpo_wbc.train.candidates import (
-        PreferencePairs,
-        RequestBuffer,
-        build_preference_pairs,
-        join_parts,
-        record_requests,
-    )
-    from controllers.ik import ChunkIK
+    from bicpo_wbc.evaluate import single_threaded, worker_context
+    from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer, join_parts
 
-    robot = robots.load_robot(bundle.robot)
-    ik = ChunkIK(robot, policy_ik_config(bundle.robot))
-    parts = []
-    for first in range(0, episodes, PREFERENCE_PART):
-        part = work / f"part-{first:04d}"
-        if (part / "pairs" / "meta.json").is_file():
-            requests, pairs = RequestBuffer.load(part / "requests"), PreferencePairs.load(part / "pairs")
-        else:
-            count = min(PREFERENCE_PART, episodes - first)
-            requests = record_requests(bundle, episodes=count, max_seconds=POLICY_SECONDS[bundle.robot],
-                                       seed=seed_set("preference") + seed, first=first)  # fmt: skip
-            ranking = dataclasses.replace(candidates, seed=int(np.random.SeedSequence([seed, first]).generate_state(1)[0]))
-            pairs = build_preference_pairs(bundle.policy, requests, ik, bundle.normalizer, ranking)
-            requests.save(part / "requests")
-            pairs.save(part / "pairs")
-        parts.append((requests, pairs))
-    return join_parts(parts)
+    folders = [work / f"part-{first:04d}" for first in range(0, episodes, PREFERENCE_PART)]
+    missing = [
+        _PreferencePart(reference, robot, folder, first, min(PREFERENCE_PART, episodes - first), seed, candidates)
+        for folder, first in zip(folders, range(0, episodes, PREFERENCE_PART))
+        if not (folder / "pairs" / "meta.json").is_file()
+    ]  # fmt: skip
+    if workers > 1 and len(missing) > 1:
+        with ProcessPoolExecutor(min(workers, len(missing)), mp_context=worker_context(),
+                                 initializer=single_threaded) as pool:  # fmt: skip
+            list(pool.map(_record_part, missing))
+    else:
+        for part in missing:
+            _record_part(part)
+    return join_parts([(RequestBuffer.load(f / "requests"), PreferencePairs.load(f / "pairs")) for f in folders])
 
 
 def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, config: PipelineConfig) -> None:

@@ -101,19 +101,25 @@ def test_the_preference_stage_sets_beta_from_its_pairs_mean_energy(demos, tmp_pa
     assert pairs.meta["energy_taus"] == [1.0, 0.5] and seen[0].taus is None and seen[0].lambda_plus is None
 
 
-def test_preference_data_resumes_from_its_saved_parts(tmp_path, monkeypatch):
-    bundle = load_bundle(_reference("bicpo", tmp_path / "reference"), robot="panda")
+@pytest.mark.slow
+def test_preference_data_in_parts_is_the_same_in_two_processes_and_resumes(tmp_path, monkeypatch):
+    reference = _reference("bicpo", tmp_path / "reference")
     monkeypatch.setattr(pipeline, "PREFERENCE_PART", 1)
     candidates = CandidateConfig(margin=1e-6)
-    requests, pairs = pipeline.preference_data(bundle, tmp_path / "work", episodes=2, seed=0, candidates=candidates)
+    kwargs = dict(episodes=2, seed=0, candidates=candidates)
+    requests, pairs = pipeline.preference_data(reference, "panda", tmp_path / "work", **kwargs)
     assert sorted(p.name for p in (tmp_path / "work").iterdir()) == ["part-0000", "part-0001"]
     assert set(requests.episode.tolist()) == {0, 1} and len(pairs) > 0
     assert pairs.request.max() < len(requests) and (requests.episode[pairs.request] == 1).any()  # rows shifted
+    # each part in its own worker process: the same requests and pairs
+    parallel_requests, parallel = pipeline.preference_data(reference, "panda", tmp_path / "two", workers=2, **kwargs)
+    np.testing.assert_array_equal(parallel_requests.handoff_q, requests.handoff_q)
+    np.testing.assert_array_equal(parallel.preferred_seed, pairs.preferred_seed)
+    np.testing.assert_array_equal(parallel.preferred, pairs.preferred)
     from bicpo_wbc.train import candidates as candidates_module
 
     monkeypatch.setattr(candidates_module, "record_requests", None)  # nothing is recorded again
-    again_requests, again = pipeline.preference_data(bundle, tmp_path / "work", episodes=2, seed=0,
-                                                     candidates=candidates)  # fmt: skip
+    again_requests, again = pipeline.preference_data(reference, "panda", tmp_path / "work", **kwargs)
     np.testing.assert_array_equal(again.request, pairs.request)
     np.testing.assert_array_equal(again_requests.handoff_q, requests.handoff_q)
 
