@@ -109,12 +109,12 @@ class Normalizer:
     from dataset statistics.
 
     object_mean, object_std: (d_v,) statistics of one object token, pooled over every real object
-    row of the dataset (`bicpo_wbc.train.batches.dataset_normalizer`); None (bundles trained
-    before they existed) leaves the tokens raw.
+    row of the dataset (`bicpo_wbc.train.batches.dataset_normalizer`); None leaves the tokens
+    raw (a bundle built without object statistics).
     handoff_mean, handoff_std: (6n,) statistics of the rolled handoff features [h_{r+k}; dh]
     over the training pairs (`with_handoff_stats`); None leaves them raw. Raw, the features mix
-    radians, rad/s and rad/s^2: accelerations of up to 20 rad/s^2 (40 in dh) beside positions
-    and displacements of a few hundredths, so the projector's layer norms saw mostly the
+    radians, rad/s and rad/s^2: accelerations of tens of rad/s^2 beside positions and
+    displacements of hundredths, so the projector's layer norms would see mostly the
     acceleration.
     """
 

@@ -2,8 +2,8 @@
 
 On a machine without a display, render on the CPU with EGL (Mesa): set the environment variable
 MUJOCO_GL=egl before mujoco is first imported (MuJoCo picks its OpenGL backend at import time),
-e.g. `MUJOCO_GL=egl python ...`. A 64x64 frame takes about 25 ms there: fine for videos and small
-image datasets.
+e.g. `MUJOCO_GL=egl python ...`. Small frames render fast enough there for videos and small
+image datasets (shadows off, `bicpo_wbc.sim.scenes`).
 
 `caption_frame` puts text bands above and below a frame (what a person watching a video needs:
 the method, the instruction, the time, the last handoff) and, on the frame of a handoff, a border

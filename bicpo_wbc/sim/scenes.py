@@ -517,7 +517,7 @@ def _work_cell(robot: Robot, table: TableSpec | None, friction: float) -> tuple[
 
 
 def _without_shadows(spec: mujoco.MjSpec) -> None:
-    """Turn off shadows: on the CPU (EGL/Mesa) they make a frame about 15 times slower."""
+    """Turn off shadows: on the CPU (EGL/Mesa) they make a frame many times slower."""
     for light in spec.lights:
         light.castshadow = False
 
