@@ -13,8 +13,8 @@ N_v visual tokens enter one by one, as a VLA's image tokens do, so that self-att
 the instruction to an object; the history's steps enter as the masked mean of their N_v visual
 tokens. A step's state token embeds [proprio_t; u_{t-1}] (proprioception and the command executed
 before it). The register is a learned token that is never masked, so every softmax has at least
-one key even when an instruction or a history is all padding (no NaN). Bundles trained before the
-request step's tokens entered have `object_tokens` False: S = 1 + L + 2T.
+one key even when an instruction or a history is all padding (no NaN). With `object_tokens`
+False the request step enters only as its mean, like the history's steps: S = 1 + L + 2T.
 
 Shapes: B batch, L instruction tokens, T history steps, N_v visual tokens per step,
 S = 1 + L + N_v + 2T context tokens, D model width.

@@ -33,8 +33,8 @@ class BicpoConfig:
         expert_layers: transformer blocks of the shared flow expert F_theta.
         visual_pool: how the history encoder makes one vector of a step's routed visual tokens:
             "attention" (VisualSelector: visual_queries queries, which read the instruction under
-            the visual-query entry, attend over the tokens) or "mean" (their masked mean; the
-            bundles trained before the selector existed).
+            the visual-query entry, attend over the tokens) or "mean" (their masked mean, which
+            blurs the objects together before the instruction can pick one).
         visual_queries: the selector's queries (at least the number of objects an instruction
             names: a target and a destination).
 
@@ -48,8 +48,8 @@ class BicpoConfig:
         lambda_ground: weight of the grounding loss: the cross-entropy of the visual selector's
             query j over the request step's tokens against the j-th object the instruction names
             (`PolicyBatch.referents`). Not in the paper's objective: the instruction-to-object
-            binding is otherwise learned only through the chunk loss, too slowly for the CPU
-            budgets here (docs/RESULTS.md). 0 trains without it.
+            binding is otherwise learned only through the chunk loss, too slowly for small
+            training budgets (docs/NOTES.md). 0 trains without it.
         tau_alpha: flow times are drawn tau ~ Beta(tau_alpha, 1), which for tau_alpha > 1 favors
             the noisy end (tau = 1) where inference evaluates the expert.
 
