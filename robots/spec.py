@@ -23,8 +23,8 @@ from robots.errors import RobotSpecError
 
 #: Absolute slack on position limits (rad or m) for round-off: targets, servo states and
 #: trajectories within it of a limit count as inside. Ruckig's profiles for vanishing moves at a
-#: limit overshoot it by round-off of about 1e-9 (measured 1.03e-9 m at the Panda gripper's open
-#: limit), so the slack sits two orders above that and still far below any encoder's resolution.
+#: limit overshoot it by round-off of about 1e-9 (a recorded case in tests/test_timing.py), so
+#: the slack sits two orders above that and still far below any encoder's resolution.
 POSITION_SLACK = 1e-7
 
 #: Name of the table geom in every model built from a spec with a table (scene and IK alike).
