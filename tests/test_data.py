@@ -78,7 +78,7 @@ def test_the_first_labelled_cycle_round_trips_and_old_records_read_as_zero(tmp_p
     episodes = [dataclasses.replace(make_synthetic_episode(0), labelled_from=5), make_synthetic_episode(1)]
     root = write_dataset(tmp_path / "ds", episodes, robot="panda", fps=20.0)
     assert [e.labelled_from for e in load_dataset(root).episodes] == [5, 0]
-    old = write_legacy_dataset(tmp_path / "old", episodes, labelled_from=False)  # before corrections existed
+    old = write_legacy_dataset(tmp_path / "old", episodes, labelled_from=False)  # no labelled_from column
     with pytest.warns(LegacyDatasetWarning):
         assert [e.labelled_from for e in load_dataset(old).episodes] == [0, 0]
     with pytest.raises(DatasetError, match="labelled_from = 12"):

@@ -1,8 +1,8 @@
 """The frozen rollout against MuJoCo ground truth, and its input checks.
 
-Tolerances (measured first, see README): on 200 random requests per robot with k = 1..8, the
-measured joint positions at the handoff stay within 2e-3 rad (or m, gripper) of the rollout's
-prediction, and the end effectors within 2 mm. The rollout's prediction equals the servo's own
+Tolerances (above the errors in docs/NOTES.md, "Measured accuracy of the rollout"): on 200
+random requests per robot with k = 1..8, the measured joint positions at the handoff stay within
+2e-3 rad (or m, gripper) of the rollout's prediction, and the end effectors within 2 mm. The rollout's prediction equals the servo's own
 setpoint state exactly: both run the same Ruckig parameterization.
 """
 

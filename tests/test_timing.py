@@ -113,8 +113,8 @@ def test_bad_states_are_rejected(timing, panda):
 def test_a_gripper_resting_on_its_limit_is_planned_despite_ruckig_round_off(timing, panda):
     """A servo state recorded in a correction episode: the gripper 1e-15 m below its open limit,
     at -1e-12 m/s, commanded to the limit. Ruckig's profile for that vanishing move overshoots
-    the limit by 1.03e-9 m, round-off that POSITION_SLACK must absorb (it once raised
-    TrajectoryError and ended the recording)."""
+    the limit by 1.03e-9 m, round-off that POSITION_SLACK must absorb (else planning raises
+    TrajectoryError)."""
     q = np.array([-0.1075580958975701, 0.27406641640101403, -0.10863784143746988, -2.3075499533872454,
                   0.05220793186820999, 2.578153798050985, 0.7915089972722953, 0.03999999999999906])  # fmt: skip
     v = np.array([-0.04821016043111742, 0.2955083378253648, 0.013844155215097282, 0.12468081101252947,
