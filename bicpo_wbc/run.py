@@ -151,7 +151,7 @@ def _run(
     rows = _ROWS[policy] + [_NAIVE]
     if policy == "bicpo" and not (bundles / "bicpo" / "bundle.json").is_file():
         # DPO found no preference pairs for this robot (its report says why): say so in the row
-        rows[0] = ("BICPO-VLA (no DPO: no valid preference pairs, see bicpo-dpo.json)", "bicpo-warmup")
+        rows[0] = ("BICPO-VLA (no DPO: no valid preference pairs, see bicpo/preference.json)", "bicpo-warmup")
     methods = [Method(name, bundles / folder) for name, folder in rows] + [expert_method()]
     settings = [Setting(method, delay) for method in methods]
     results = evaluate_settings(settings, robot, episodes=episodes, seed=seed, workers=workers)

@@ -37,6 +37,8 @@ _EXPORTS = {
     "load_bundle": "bicpo_wbc.runtime.bundle",
     "save_bundle": "bicpo_wbc.runtime.bundle",
     "save_derived": "bicpo_wbc.runtime.bundle",
+    "save_preference_report": "bicpo_wbc.runtime.bundle",
+    "save_rtc_bundle": "bicpo_wbc.runtime.bundle",
     "ContinuationCosts": "bicpo_wbc.runtime.costs",
     "CostError": "bicpo_wbc.runtime.costs",
     "continuation_costs": "bicpo_wbc.runtime.costs",
