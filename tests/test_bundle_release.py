@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import bicpo_wbc.runtime.bundle as bundle_module
 from bicpo_wbc import run
 from bicpo_wbc.runtime.bundle import (
     PREFERENCE_REPORT,
@@ -64,7 +65,7 @@ def test_a_bundle_records_its_recipe_and_the_commit_that_wrote_it(panda, tmp_pat
     assert bundle.recipe == RECIPE and json.loads((path / "bundle.json").read_text())["recipe"] == RECIPE
     assert bundle.commit == source_commit()
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
-    if head:  # a source checkout: the commit is its HEAD, marked when tracked files changed
+    if head and Path(bundle_module.__file__).resolve().is_relative_to(REPO):  # run from a source checkout
         assert bundle.commit in (head, f"{head}-dirty")
     assert load_bundle(_save(tmp_path / "plain", "legato", panda), robot="panda").recipe is None
 
