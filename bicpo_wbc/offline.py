@@ -199,11 +199,8 @@ def compare_offline(
         return np.bincount(cluster, weights=means, minlength=episodes.size)
 
     counts = np.bincount(cluster, minlength=episodes.size).astype(np.float64)
-    ratio = {
-        field: stats.paired_ratio(sums(reference, field), counts, sums(policy, field), counts, resamples=resamples,
-                                  seed=seed)  # fmt: skip
-        for field in ("jump", "trend")
-    }
+    common = {"resamples": resamples, "seed": seed}
+    ratio = {f: stats.paired_ratio(sums(reference, f), counts, sums(policy, f), counts, **common) for f in ("jump", "trend")}
     return OfflineComparison(int(keep.sum()), int(episodes.size), _summary(reference, keep), _summary(policy, keep),
                              ratio["jump"], ratio["trend"])  # fmt: skip
 
@@ -247,8 +244,8 @@ def held_out_requests(reference_bundle, path: Path, episodes: int | None) -> Req
 def comparison_table(result: OfflineComparison, names: tuple[str, str]) -> str:
     """A markdown table of the comparison."""
     lines = [
-        f"{result.requests} held-out requests from {result.episodes} episodes, the same noises for both policies; "
-        "ratios with 95% paired bootstrap intervals over episodes",
+        (f"{result.requests} held-out requests from {result.episodes} episodes, the same noises for both policies; "
+         "ratios with 95% paired bootstrap intervals over episodes"),
         "",
         "| policy | J_jump | J_trend | seam ratio (median) | J_jump > 0.05 | valid samples |",
         "|---|---|---|---|---|---|",
@@ -257,8 +254,9 @@ def comparison_table(result: OfflineComparison, names: tuple[str, str]) -> str:
         lines.append(f"| {name} | {s.jump:.3e} | {s.trend:.3e} | {s.seam_median:.2f} | {s.catastrophic:.2%} | "
                      f"{s.valid:.1%} |")  # fmt: skip
     j, t = result.jump_ratio, result.trend_ratio
-    lines += ["", f"{names[1]} / {names[0]}: J_jump x{j.estimate:.3f} [{j.low:.3f}, {j.high:.3f}], "
-              f"J_trend x{t.estimate:.3f} [{t.low:.3f}, {t.high:.3f}]"]  # fmt: skip
+    ratios = (f"{names[1]} / {names[0]}: J_jump x{j.estimate:.3f} [{j.low:.3f}, {j.high:.3f}], "
+              f"J_trend x{t.estimate:.3f} [{t.low:.3f}, {t.high:.3f}]")  # fmt: skip
+    lines += ["", ratios]
     if result.energies is not None:
         ref, pol = result.energies["reference"], result.energies["policy"]
         lines.append(f"preferred-chunk energy {ref[0]:.4g} -> {pol[0]:.4g}, rejected {ref[1]:.4g} -> {pol[1]:.4g}")

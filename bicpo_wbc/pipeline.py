@@ -44,7 +44,12 @@ from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_i
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
-from bicpo_wbc.runtime.bundle import load_bundle, save_bundle, save_derived
+from bicpo_wbc.runtime.bundle import (
+    load_bundle,
+    save_derived,
+    save_preference_report,
+    save_rtc_bundle,
+)
 from bicpo_wbc.runtime.features import PROPRIO_KINDS
 from bicpo_wbc.train.candidates import CandidateConfig
 from bicpo_wbc.train.imitation import ModelSize, train
@@ -186,8 +191,8 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
                          **kwargs)["imitation"]  # fmt: skip
             shutil.copytree(host, bundles / kind, dirs_exist_ok=True)
     fm = load_bundle(bundles / "flow-matching", robot=robot)
-    save_bundle(bundles / "rtc", robot=robot, kind="rtc", policy=fm.policy, tokenizer=fm.tokenizer,
-                normalizer=fm.normalizer, layout=fm.layout, rtc=RTCConfig(execution_horizon=fm.layout.stride))  # fmt: skip
+    save_rtc_bundle(bundles / "rtc", host=bundles / "flow-matching", rtc=RTCConfig(execution_horizon=fm.layout.stride),
+                    recipe={"pipeline": _config_json(config), "seed": seed})  # fmt: skip
     print(f"imitation done ({time.perf_counter() - start:.0f} s)")
     for reference, dpo, sft in PREFERENCE_STAGES:
         if _done(bundles / reference) and not (_done(bundles / dpo) and _done(bundles / sft)):
@@ -235,21 +240,22 @@ def preference_stage(
     """Continuation preference optimization of one reference bundle: record its requests, build
     same-condition preference pairs (both kept in `work`), then Flow-DPO into `dpo_out` and, from
     a fresh copy of the reference on the same pairs, replay and budget, chosen-only SFT into
-    `sft_out` (None: no SFT). A report (request and pair counts, what the ranking dropped) goes
-    to `<dpo_out>-dpo.json`; with no pair there is nothing to learn and no bundle is written.
-    Returns the report."""
+    `sft_out` (None: no SFT). A report (request and pair counts, what the ranking dropped, beta
+    and lambda_+) goes into each bundle as preference.json, and the recipe (the pipeline config,
+    the reference, the replay data) into its bundle.json; with no pair there is nothing to
+    learn, no bundle is written and `dpo_out` holds the report alone. Returns the report."""
     from bicpo_wbc.sim.observations import MAX_OBJECTS
     from bicpo_wbc.train.batches import build_pairs
-    from bicpo_wbc.train.dpo import DPOConfig, train_dpo, train_sft
+    from bicpo_wbc.train.dpo import DPOConfig, support_weight, train_dpo, train_sft
 
     bundle = load_bundle(reference, robot=robot)
     requests, pairs = preference_data(reference, robot, work, episodes=config.dpo_episodes, seed=seed,
                                       candidates=config.candidates, workers=config.workers)  # fmt: skip
-    report = {"reference": reference.name, "requests": len(requests), "pairs": len(pairs), "ranking": pairs.meta}
-    dpo_out.parent.mkdir(parents=True, exist_ok=True)
-    (dpo_out.parent / f"{dpo_out.name}-dpo.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    report = {"reference": reference.name, "requests": len(requests), "pairs": len(pairs),
+              "episodes": len(np.unique(requests.episode)), "ranking": pairs.meta}  # fmt: skip
     if len(pairs) == 0:
-        print(f"{reference.name}: no preference pair from {len(requests)} requests (see {dpo_out.name}-dpo.json): "
+        save_preference_report(dpo_out, report)
+        print(f"{reference.name}: no preference pair from {len(requests)} requests (see {dpo_out}/preference.json): "
               "every candidate was invalid or within the margin; no DPO or SFT bundle written")  # fmt: skip
         return report
     replay = build_pairs(load_dataset(data), robots.load_robot(robot), bundle.tokenizer, bundle.normalizer,
@@ -257,11 +263,20 @@ def preference_stage(
     energy = float(np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy])))
     beta = config.dpo_beta_scale / max(energy, 1e-6)  # energies at the sampler's own flow times
     dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=beta, progress=False)
-    save_derived(dpo_out, bundle, train_dpo(bundle.policy, pairs, requests, replay, dpo))
+    report.update(beta=beta, lambda_plus=support_weight(pairs.confidence, beta), energy_taus=pairs.meta["energy_taus"])
+    recipe = {"pipeline": _config_json(config), "seed": seed, "reference": str(reference),
+              "reference_commit": bundle.commit, "replay": str(data), "preference_data": str(work)}  # fmt: skip
+    save_derived(dpo_out, bundle, train_dpo(bundle.policy, pairs, requests, replay, dpo), recipe=recipe, report=report)
     if sft_out is not None:
         fresh = load_bundle(reference, robot=robot)
-        save_derived(sft_out, fresh, train_sft(fresh.policy, pairs, requests, replay, dpo))
+        save_derived(sft_out, fresh, train_sft(fresh.policy, pairs, requests, replay, dpo),
+                     recipe={**recipe, "objective": "chosen-only SFT"}, report=report)  # fmt: skip
     return report
+
+
+def _config_json(config: PipelineConfig) -> dict:
+    """The pipeline config as plain JSON (dataclasses as dicts, tuples as lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
 #: Episodes recorded (and their candidates ranked) per saved part of a preference data set.

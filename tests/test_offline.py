@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_candidates import TINY, synthetic_requests, tight_normalizer
 
 from bicpo_wbc.offline import (
     OfflineError,
@@ -21,7 +22,6 @@ from bicpo_wbc.runtime.features import PairLayout
 from bicpo_wbc.train.candidates import CandidateConfig, build_preference_pairs
 from bicpo_wbc.train.imitation import make_policy
 from controllers.ik import ChunkIK
-from test_candidates import TINY, synthetic_requests, tight_normalizer
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

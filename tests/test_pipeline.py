@@ -3,17 +3,23 @@ are kept, and continuity-DPO and chosen-only SFT bundles are written from the sa
 changing only the parameters DPO may change."""
 
 import dataclasses
-import json
 
 import numpy as np
 import pytest
 import torch
+from recorded import moving_episode
 
 import robots
 from bicpo_wbc import pipeline
 from bicpo_wbc.data import load_dataset, write_dataset
 from bicpo_wbc.pipeline import ABLATIONS, PipelineConfig, preference_stage
-from bicpo_wbc.runtime.bundle import BundleError, load_bundle, save_bundle, save_derived
+from bicpo_wbc.runtime.bundle import (
+    BundleError,
+    load_bundle,
+    save_bundle,
+    save_derived,
+    save_rtc_bundle,
+)
 from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.sim import make_scene
 from bicpo_wbc.train.candidates import CandidateConfig, PreferencePairs, RequestBuffer
@@ -22,7 +28,6 @@ from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 from controllers.task_space import task_space_chunk
 from policies.bicpo_vla import BicpoVLA
 from policies.rtc import RTCConfig
-from recorded import moving_episode
 
 TINY = ModelSize(d_model=32, heads=2, layers=1)
 
@@ -45,8 +50,12 @@ def _reference(kind: str, path):
     n, home = robot.spec.n, task_space_chunk(robot, robot.spec.home[None])[0]
     std = np.r_[[0.005] * 3, [0.01] * 6, [0.001]]
     normalizer = Normalizer(home, std, np.zeros(2 * n), np.ones(2 * n), robot.spec.home, np.ones(n))
+    if kind == "rtc":  # guidance on a host bundle beside it
+        host = save_bundle(path.parent / f"{path.name}-host", robot="panda", kind="flow-matching", policy=policy,
+                           tokenizer=tokenizer, normalizer=normalizer, layout=layout)  # fmt: skip
+        return save_rtc_bundle(path, host=host, rtc=RTCConfig())
     return save_bundle(path, robot="panda", kind=kind, policy=policy, tokenizer=tokenizer, normalizer=normalizer,
-                       layout=layout, rtc=RTCConfig() if kind == "rtc" else None)  # fmt: skip
+                       layout=layout)  # fmt: skip
 
 
 def _changed(reference, other) -> set[str]:
@@ -63,7 +72,11 @@ def test_the_preference_stage_writes_dpo_and_sft_from_the_same_pairs(kind, demos
     report = preference_stage("panda", reference, demos, work, dpo, sft, seed=0, config=config)
 
     assert report["pairs"] > 0 and report["requests"] == 50  # a failing run: 20 s of 50 ms cycles, a request every 8
-    assert json.loads((tmp_path / "dpo-dpo.json").read_text())["pairs"] == report["pairs"]
+    for bundle in (dpo, sft):
+        stored = load_bundle(bundle, robot="panda")
+        assert stored.preference_report["pairs"] == report["pairs"] and stored.recipe["reference"] == str(reference)
+    assert report["lambda_plus"] == pytest.approx(np.mean(PreferencePairs.load(work / "part-0000" / "pairs").confidence)
+                                                  * report["beta"] / 2)  # fmt: skip
     part = work / "part-0000"
     pairs, requests = PreferencePairs.load(part / "pairs"), RequestBuffer.load(part / "requests")
     assert len(pairs) == report["pairs"] and len(requests) == report["requests"]
@@ -129,7 +142,9 @@ def test_a_derived_bundle_keeps_everything_but_the_weights(tmp_path):
     path = save_derived(tmp_path / "copy", reference, reference.policy)
     copy = load_bundle(path, robot="panda", kind="rtc")
     assert copy.policy.config == reference.policy.config and copy.layout == reference.layout
-    assert (tmp_path / "copy" / "normalizer.json").read_text() == (tmp_path / "rtc" / "normalizer.json").read_text()
+    assert (tmp_path / "copy" / "host" / "normalizer.json").read_text() == (
+        tmp_path / "rtc-host" / "normalizer.json"
+    ).read_text()
     with pytest.raises(BundleError, match="RTCSampler"):
         save_derived(tmp_path / "bad", reference, reference.policy.host)
 

@@ -31,8 +31,8 @@ import numpy as np
 import safetensors.numpy
 import torch
 
-from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.episodes import run_episode
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.runtime.bundle import Bundle
 from bicpo_wbc.runtime.costs import continuation_costs, prefer
 from bicpo_wbc.runtime.executor import ChunkRequest, RandomDelay
@@ -257,7 +257,7 @@ def record_requests(
         task = sample_task(scene, rng)
         sources: list[RecordingSource] = []
 
-        def factory(scene, task, rng, episode=episode):
+        def factory(scene, task, rng, episode=episode, sources=sources):
             sources.append(bundle_source(bundle, scene_observer(scene), scene.robot, task.instruction,
                                          seed=_seed(seed, _EPISODE_STREAM, episode), source_class=RecordingSource,
                                          episode=episode))  # fmt: skip

@@ -31,17 +31,25 @@ from bicpo_wbc.runtime.bundle import load_bundle, save_bundle
 from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.sim import all_tasks, make_scene
 from bicpo_wbc.sim.observations import MAX_OBJECTS, TOKEN_DIM
-from bicpo_wbc.train.batches import Pairs, build_pairs, dataset_normalizer, with_handoff_normalized
+from bicpo_wbc.train.batches import (
+    Pairs,
+    build_pairs,
+    dataset_normalizer,
+    with_handoff_normalized,
+)
 from policies.bicpo_vla import BicpoConfig, BicpoVLA
 from policies.encoders import WordTokenizer
 from policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 from policies.legato import LegatoConfig, LegatoPolicy
 from policies.trainer import Trainer, TrainerConfig
 
-
 #: Euler steps at inference of the BICPO-VLA policies trained here (BicpoConfig.sampling_steps):
 #: two, not the paper's one (docs/NOTES.md, "Two Euler steps").
 SAMPLING_STEPS = 2
+#: Stages a bundle can be continued in (`continue_training`).
+CONTINUED_STAGES = ("imitation", "warmup")
+#: What a warm-up or a continued stage may update (`train`, `continue_training`).
+TRAINED_SCOPES = ("all", "continuation")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,16 +164,22 @@ def train(
     variant: dict | None = None,
     proprio: str = "position_velocity",
     history_dropout: float = 0.0,
+    warmup_trains: str = "continuation",
 ) -> dict[str, Path]:
     """Train `kind` on the demonstrations in `data`; returns the written bundle folders.
 
     For BICPO-VLA, `warmup_steps` (default `steps`; 0 skips the stage) and `warmup_lr` (default
-    `lr`; its cosine schedule restarts there) set the warm-up stage's budget, `variant`
+    `lr`; its cosine schedule restarts there) set the warm-up stage's budget, `warmup_trains`
+    what it updates (TRAINED_SCOPES: "continuation", the default, keeps the semantic pathway
+    that identifies the behavior as imitation left it and trains P_psi, W_g and the expert's
+    attention, MLPs and head to use the rolled handoff; "all" trains every parameter), `variant`
     overrides BicpoConfig fields (see make_policy), `proprio` picks the proprio features
     (`PairLayout.proprio`), `history_dropout` the share of training pairs seen with their
     history cut to the request's step (`Pairs.sampler`), and an imitation bundle already in
     `out/imitation` is continued from instead of trained again. The bundles' normalizer holds
     the dataset's statistics and the pairs' handoff statistics (`with_handoff_normalized`)."""
+    if warmup_trains not in TRAINED_SCOPES:
+        raise ValueError(f"warmup_trains {warmup_trains!r}: expected one of {', '.join(TRAINED_SCOPES)}")
     torch.manual_seed(seed)
     robot = robots.load_robot(robot_name)
     alignment = "handoff" if kind == "bicpo" else "request"
@@ -175,22 +189,29 @@ def train(
     train_pairs, val_pairs = pairs.split(0.1, seed)
     policy = make_policy(kind, robot, layout, tokenizer, size, variant)
     warmup = steps if warmup_steps is None else warmup_steps
-    warmup_stage = ("warmup", lambda p: p, True, warmup, lr if warmup_lr is None else warmup_lr)
-    stages = [("imitation", _without_handoff, False, steps, lr)] + ([warmup_stage] if warmup else [])
+    warmup_stage = _StageFit("warmup", lambda p: p, True, warmup, lr if warmup_lr is None else warmup_lr,
+                             warmup_trains)  # fmt: skip
+    stages = [_StageFit("imitation", _without_handoff, False, steps, lr)] + ([warmup_stage] if warmup else [])
     if kind != "bicpo":
-        stages = [("imitation", lambda p: p, True, steps, lr)]
+        stages = [_StageFit("imitation", lambda p: p, True, steps, lr)]
     written = {}
     if kind == "bicpo" and (out / "imitation" / "bundle.json").is_file():
         policy.load_state_dict(load_bundle(out / "imitation", robot=robot_name, kind="bicpo").policy.state_dict())
         written["imitation"] = out / "imitation"
         stages = stages[1:]
-    for name, view, handoff_active, stage_steps, stage_lr in stages:
-        bundle_dir = out / ("imitation" if name == "imitation" and kind == "bicpo" else "final")
-        fit = _StageFit(name, view, handoff_active, stage_steps, stage_lr)
-        written[name] = _fit_stage(policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, kind, tokenizer,
-                                   normalizer, layout, batch_size=batch_size, seed=seed, progress=progress,
-                                   history_dropout=history_dropout)  # fmt: skip
+    recipe = {"data": str(data), "episodes": _episode_count(data), "seed": seed, "batch_size": batch_size,
+              "history_dropout": history_dropout, "size": dataclasses.asdict(size), "variant": variant or {}}  # fmt: skip
+    for fit in stages:
+        bundle_dir = out / ("imitation" if fit.name == "imitation" and kind == "bicpo" else "final")
+        written[fit.name] = _fit_stage(policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, kind,
+                                       tokenizer, normalizer, layout, batch_size=batch_size, seed=seed,
+                                       progress=progress, history_dropout=history_dropout, recipe=recipe)  # fmt: skip
     return written
+
+
+def _episode_count(data: Path) -> int:
+    """Episodes of the dataset at `data` (its info.json)."""
+    return int(load_dataset(data, with_stats=False).info["total_episodes"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,10 +242,12 @@ def latest_checkpoint(directory: Path) -> Path | None:
 def _fit_stage(
     policy, train_pairs: Pairs, val_pairs: Pairs, fit: _StageFit, out: Path, bundle_dir: Path, robot_name: str,
     kind: str, tokenizer: WordTokenizer, normalizer: Normalizer, layout: PairLayout, *, batch_size: int, seed: int,
-    progress: bool, history_dropout: float,
+    progress: bool, history_dropout: float, recipe: dict,
 ) -> Path:  # fmt: skip
     """Train `policy` for one stage (trainer state in `out/trainer-<name>`, resumed from its
-    latest checkpoint when one is there); returns the bundle written to `bundle_dir`."""
+    latest checkpoint when one is there); returns the bundle written to `bundle_dir`, whose
+    recipe is `recipe` with this stage's name, steps, learning rate and trained scope added
+    (after the stages before it, `recipe["stages"]`)."""
     trainer_dir = out / f"trainer-{fit.name}"
     config = TrainerConfig(
         steps=fit.steps,
@@ -249,14 +272,12 @@ def _fit_stage(
     finally:
         for p, flag in flags:
             p.requires_grad_(flag)
+    stage = {"stage": fit.name, "steps": fit.steps, "lr": fit.lr, "trains": fit.trains}
+    recipe["stages"] = [*recipe.get("stages", []), stage]
     return save_bundle(bundle_dir, robot=robot_name, kind=kind, policy=policy, tokenizer=tokenizer,
-                       normalizer=normalizer, layout=layout, handoff_active=fit.handoff_active)  # fmt: skip
+                       normalizer=normalizer, layout=layout, handoff_active=fit.handoff_active,
+                       recipe=dict(recipe))  # fmt: skip
 
-
-#: Stages a bundle can be continued in (`continue_training`).
-CONTINUED_STAGES = ("imitation", "warmup")
-#: What a continued stage may update (`continue_training`).
-TRAINED_SCOPES = ("all", "continuation")
 
 
 def continue_training(
@@ -307,9 +328,12 @@ def continue_training(
     imitation = stage == "imitation"
     fit = _StageFit(stage, _without_handoff if imitation else (lambda p: p), not imitation, steps, lr, trains)
     bundle_dir = out / ("imitation" if imitation else "final")
+    recipe = {"continued_from": str(source), "source_recipe": bundle.recipe, "source_commit": bundle.commit,
+              "data": str(data), "episodes": _episode_count(data), "seed": seed, "batch_size": batch_size,
+              "history_dropout": history_dropout}  # fmt: skip
     return _fit_stage(bundle.policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, "bicpo",
                       bundle.tokenizer, bundle.normalizer, bundle.layout, batch_size=batch_size, seed=seed,
-                      progress=progress, history_dropout=history_dropout)  # fmt: skip
+                      progress=progress, history_dropout=history_dropout, recipe=recipe)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:
