@@ -1,4 +1,5 @@
-"""Position range of a Ruckig trajectory: a cheap conservative bound, and the exact range.
+"""Position range of a Ruckig trajectory: a cheap conservative bound, and the exact range; and
+the range that every trajectory from a state covers, whatever its target (`unavoidable_range`).
 
 Ruckig's free edition's own `Trajectory.position_extrema` misses extrema of some profiles
 (pantor/ruckig#215, fixed only in the Pro edition): it reported 1.7569 rad for a Panda trajectory
@@ -56,6 +57,44 @@ def acceleration_bound(a0: np.ndarray, a_max: np.ndarray) -> np.ndarray:
     """Bound (..., n) on |a| over a whole Ruckig trajectory that starts at acceleration a0
     (..., n), with acceleration limits a_max (n,): max(a_max, |a0|) (1 + A_SLACK)."""
     return np.maximum(a_max, np.abs(a0)) * (1.0 + A_SLACK)
+
+
+def unavoidable_range(
+    q: np.ndarray, v: np.ndarray, a: np.ndarray, a_max: np.ndarray, j_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The positions that every trajectory from the state (q, v, a) reaches, whatever its target:
+    its motion carries it at least down to `low` and up to `high` before it can turn back.
+
+    Toward lower positions, the velocity at every instant is highest when the acceleration rises
+    as fast as the jerk limit allows to the bound A of `acceleration_bound`: a*(t) = min(a0 + j t,
+    A). Every trajectory within those limits has a(t) <= a*(t), hence v(t) <= v*(t) and p(t) <=
+    p*(t) at every t; so at the instant t_b where v* returns to zero (p* at its lowest), every
+    trajectory is at or below low = p*(t_b). No such instant (v* never negative): low = q. The
+    upper end is the mirror image. A state at a limit, at rest, with its acceleration pointing out
+    of the limits passes the limit by 2 |a0|^3 / (3 j^2) at the least.
+
+    Args:
+        q, v, a: (n,) positions (rad or m), velocities, accelerations.
+        a_max, j_max: (n,) acceleration and jerk limits.
+
+    Returns:
+        low, high: (n,) each, low <= q <= high.
+    """
+    # toward lower positions (x = q) and toward higher ones (x = -q) at once, on a leading axis
+    x, vx, ax = (np.stack([s, -s]) for s in (q, v, a))
+    cap = acceleration_bound(a, a_max)
+    rise = (cap - ax) / j_max  # until a* reaches A
+    v_rise = vx + rise * (ax + rise * (j_max * 0.5))
+    x_rise = x + rise * (vx + rise * (ax * 0.5 + rise * (j_max / 6.0)))
+    t_slowest = np.maximum(-ax / j_max, 0.0)  # where a* = 0: v* at its lowest, within the rise
+    v_slowest = vx + t_slowest * (ax + t_slowest * (j_max * 0.5))
+    # v* back at zero: within the rise (the later root of v0 + a0 t + j t^2 / 2), or after it
+    t_within = (np.sqrt(np.maximum(ax * ax - 2.0 * j_max * vx, 0.0)) - ax) / j_max
+    x_within = x + t_within * (vx + t_within * (ax * 0.5 + t_within * (j_max / 6.0)))
+    t_after = -v_rise / cap
+    x_after = x_rise + t_after * (v_rise + t_after * (cap * 0.5))
+    lowest = np.where(v_slowest >= 0.0, x, np.where(v_rise >= 0.0, x_within, x_after))
+    return np.minimum(lowest[0], q), np.maximum(-lowest[1], q)
 
 
 def position_range_bound(

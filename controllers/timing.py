@@ -20,10 +20,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import InputParameter, Result, Ruckig, Synchronization, Trajectory
+from ruckig import InputParameter, Result, Ruckig, RuckigError, Synchronization, Trajectory
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError, real_array
-from controllers.extrema import acceleration_bound, phase_position_range, piece_range_bound, profile_phases
+from controllers.extrema import (
+    acceleration_bound,
+    phase_position_range,
+    piece_range_bound,
+    profile_phases,
+    unavoidable_range,
+)
 from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
@@ -237,7 +243,8 @@ class JointTiming:
         Raises:
             InvalidTargetError: the target is malformed or outside the position limits.
             TrajectoryError: Ruckig fails, or its trajectory leaves the position limits even
-                when the target is to be reached at rest.
+                when the target is to be reached at rest, or the state's velocity and
+                acceleration carry it past a limit whatever the target.
         """
         target = self.check_target(target)
         trajectory = Trajectory(self.n)
@@ -298,8 +305,16 @@ class JointTiming:
         return ServoState(q=q, v=v, a=a, command=targets[-1].copy())
 
     def _calculate(self, trajectory: Trajectory, target: list[float]) -> None:
-        """Fill `trajectory` from the current input parameters, or raise TrajectoryError."""
-        result = self._otg.calculate(self._input, trajectory)
+        """Fill `trajectory` from the current input parameters, or raise TrajectoryError: Ruckig
+        reports some failures as a result and raises others (RuckigError, e.g. no time-optimal
+        profile for a degree of freedom)."""
+        try:
+            result = self._otg.calculate(self._input, trajectory)
+        except RuckigError as error:
+            reason = str(error).strip().splitlines()[0].removesuffix("input:").strip()
+            raise TrajectoryError(
+                f"Ruckig failed ({reason}) for target {target} from q {list(self._input.current_position)}"
+            ) from error
         if result not in (Result.Working, Result.Finished):
             raise TrajectoryError(
                 f"Ruckig returned {result} for target {target} from q {list(self._input.current_position)}"
@@ -319,8 +334,14 @@ class JointTiming:
         leaves the limits, at rest; if that still does (a synchronized degree of freedom slowed
         down to the others' duration can wander past a target at a limit), at rest with every
         degree of freedom time-optimal on its own. Each attempt must keep PREFERRED_SLACK; the
-        last is also taken within POSITION_SLACK (Ruckig's round-off at a limit). The attempts
-        before `first_attempt` are skipped (the caller found the first one outside)."""
+        last is also taken within POSITION_SLACK (Ruckig's round-off at a limit, or the small
+        overshoot of a target at a limit that its time-optimal profile may make), unless the
+        start state's own motion carries it further past a limit than PREFERRED_SLACK
+        (`_carried_outside`): then no trajectory stays inside.
+        The attempts before `first_attempt` are skipped (the caller found the first one outside).
+
+        Raises:
+            TrajectoryError: Ruckig fails, or the last attempt leaves the limits as above."""
         inp = self._input
         inp.current_position, inp.current_velocity, inp.current_acceleration = start
         inp.target_position = target
@@ -338,12 +359,29 @@ class JointTiming:
             checked = self._exact_ranges([trajectory], samples)
             if self._first_outside(*checked, PREFERRED_SLACK) is None:
                 return
-        if self._first_outside(*checked, POSITION_SLACK) is None:  # at rest, unsynchronized: round-off only
+        carried = self._carried_outside(start)
+        if carried.any():
+            raise TrajectoryError(
+                f"the state q {start[0]}, v {start[1]}, a {start[2]} carries {self._names(carried)} past the "
+                "position limits whatever the target: no trajectory stays inside"
+            )
+        if self._first_outside(*checked, POSITION_SLACK) is None:  # at rest, unsynchronized
             return
         raise TrajectoryError(
             f"no trajectory to target {target} from q {list(inp.current_position)}, "
             f"v {list(inp.current_velocity)} stays inside the position limits"
         )
+
+    def _carried_outside(self, start: list[list[float]]) -> np.ndarray:
+        """Mask (n,) of the degrees of freedom whose state `start` [q, v, a] passes a limit, on
+        every trajectory within the acceleration and jerk limits, by more than PREFERRED_SLACK
+        beyond the limit or beyond its own position where that already lies outside
+        (`unavoidable_range`). A position within POSITION_SLACK outside a limit at rest is
+        round-off a trajectory may start from; a velocity or acceleration toward the outside is not."""
+        q, v, a = (np.array(x, dtype=np.float64) for x in start)
+        low, high = unavoidable_range(q, v, a, self._a_max, self._j_max)
+        below = low < np.minimum(q, self._q_min) - PREFERRED_SLACK
+        return below | (high > np.maximum(q, self._q_max) + PREFERRED_SLACK)
 
     def _exact_ranges(
         self, trajectories: list[Trajectory], samples: "_Samples"
