@@ -17,11 +17,13 @@ from hypothesis import strategies as st
 from ruckig import InputParameter, Ruckig, Synchronization, Trajectory
 
 from controllers.extrema import (
+    A_SLACK,
     acceleration_bound,
     phase_position_range,
     position_range_bound,
     profile_phases,
     trajectory_position_range,
+    unavoidable_range,
 )
 from controllers.timing import SEGMENTS, JointTiming
 
@@ -165,3 +167,66 @@ def test_a_broken_premise_is_left_to_the_exact_check(sign):
     samples = np.array([[[[0.0], [0.0]], [[0.0], [sign * 2.0]]]])  # v jumps by 2 in 0.1 s at |a| <= 10
     low, high = position_range_bound(samples, np.array([0.1]), np.array([[10.0]]))
     assert low[0, 0] == -np.inf and high[0, 0] == np.inf
+
+
+def test_unavoidable_range_closed_forms(panda):
+    """At rest with an acceleration a0 that reverses without reaching a_max: the state passes its
+    position by 2 |a0|^3 / (3 j^2) the way a0 points. Moving at v0 without acceleration, fast
+    enough to reach a_max while braking: the jerk-limited braking distance v0^2 / (2 a_max) +
+    |v0| a_max / (2 j) - a_max^3 / (24 j^2) (`JointTiming.stream_velocity` caps the speed by it
+    without the last term, a little more cautiously). Moving away from a side with an
+    acceleration that does not turn it back: that side stays at q."""
+    spec = panda.spec
+    a_max, j_max = spec.acceleration_max, spec.jerk_max
+    q = spec.home
+    zeros = np.zeros(spec.n)
+    for sign in (1.0, -1.0):
+        a0 = sign * 0.4 * a_max
+        low, high = unavoidable_range(q, zeros, a0, a_max, j_max)
+        reach = 2 * np.abs(a0) ** 3 / (3 * j_max**2)
+        np.testing.assert_allclose((high - q) if sign > 0 else (q - low), reach, rtol=1e-9)
+        assert np.all((low if sign > 0 else high) == q)
+        v0 = sign * 0.8 * spec.velocity_max
+        assert np.all(np.abs(v0) > a_max**2 / (2 * j_max))
+        low, high = unavoidable_range(q, v0, zeros, a_max, j_max)
+        cap = a_max * (1 + A_SLACK)  # the acceleration bound Ruckig's trajectories keep
+        braking = v0**2 / (2 * cap) + np.abs(v0) * cap / (2 * j_max) - cap**3 / (24 * j_max**2)
+        np.testing.assert_allclose((high - q) if sign > 0 else (q - low), braking, rtol=1e-12)
+        assert np.all((low if sign > 0 else high) == q)
+
+
+@settings(max_examples=100, deadline=None)
+@given(**near_limit_states)
+def test_every_trajectory_covers_the_unavoidable_range(
+    robot, seed, gap, speed, accel, target_gap, upper, attempt, extreme
+):
+    """Whatever its target and attempt, a Ruckig trajectory from a state reaches at least down to
+    the low and up to the high end of its `unavoidable_range` (exact ranges, round-off aside)."""
+    spec = robot.spec
+    trajectory, (q, v, a) = _raw_trajectory(
+        spec, np.random.default_rng(seed), gap, speed, accel, target_gap, upper, attempt, extreme
+    )
+    low, high = trajectory_position_range(trajectory)
+    forced_low, forced_high = unavoidable_range(q, v, a, spec.acceleration_max, spec.jerk_max)
+    assert np.all(forced_low <= q) and np.all(q <= forced_high)
+    assert np.all(low <= forced_low + 1e-12) and np.all(forced_high <= high + 1e-12)
+
+
+def test_ruckig_reaches_the_unavoidable_range_from_rest(robot):
+    """From rest with a random acceleration, Ruckig's trajectory back to the start passes it by
+    exactly the unavoidable amount (the bound is tight)."""
+    spec = robot.spec
+    rng = np.random.default_rng(3)
+    otg, inp, trajectory = Ruckig(spec.n), InputParameter(spec.n), Trajectory(spec.n)
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = spec.velocity_max, spec.acceleration_max, spec.jerk_max
+    inp.synchronization = Synchronization.No
+    for _ in range(20):
+        q = robot.random_configuration(rng, margin=0.1)
+        a = rng.uniform(0.2, 1.0, spec.n) * rng.choice([-1.0, 1.0], spec.n) * spec.acceleration_max
+        inp.current_position, inp.current_velocity, inp.current_acceleration = q, np.zeros(spec.n), a
+        inp.target_position, inp.target_velocity, inp.target_acceleration = q, np.zeros(spec.n), np.zeros(spec.n)
+        otg.calculate(inp, trajectory)
+        low, high = trajectory_position_range(trajectory)
+        forced_low, forced_high = unavoidable_range(q, np.zeros(spec.n), a, spec.acceleration_max, spec.jerk_max)
+        reached = np.where(a < 0, q - low, high - q)
+        np.testing.assert_allclose(reached, np.where(a < 0, q - forced_low, forced_high - q), rtol=1e-6)

@@ -10,11 +10,12 @@ non-finite input raises NonFiniteInputError.
 import mujoco
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
-from ruckig import InputParameter, Ruckig, Trajectory
+from ruckig import InputParameter, Ruckig, Synchronization, Trajectory
 
 from controllers.errors import TrajectoryError
+from controllers.extrema import unavoidable_range
 from controllers.ik import ChunkIK
 from controllers.safety import (
     CollisionChecker,
@@ -25,7 +26,7 @@ from controllers.safety import (
     trajectory_position_range,
 )
 from controllers.task_space import task_space_chunk
-from controllers.timing import CyclePlan, JointTiming, ServoState
+from controllers.timing import POSITION_SLACK, PREFERRED_SLACK, CyclePlan, JointTiming, ServoState
 from robots.errors import RobotSpecError
 from robots.spec import TABLE_GEOM, TableSpec
 
@@ -334,11 +335,26 @@ def _guarded_plan(timing: JointTiming, state: ServoState, target: np.ndarray):
 
 
 def _assert_inside(timing: JointTiming, plan: CyclePlan) -> None:
+    """Every servo setpoint and 200 samples of the whole trajectory within the limits, up to the
+    POSITION_SLACK that JointTiming's last attempt and `check_plan_within_limits` allow: Ruckig's
+    round-off at a limit, and the overshoot of a target at a limit that its time-optimal at-rest
+    profile may make from a state that could stay inside (7.65e-8 m at the Panda gripper in the
+    third @example below)."""
     spec = timing.spec
     q_ref, _, _ = timing.setpoints(plan)
     dense = np.array([plan.trajectory.at_time(t)[0] for t in np.linspace(0, plan.trajectory.duration, 200)])
     for samples in (q_ref, dense):
-        assert np.all(samples >= spec.position_min - 1e-9) and np.all(samples <= spec.position_max + 1e-9)
+        assert np.all(samples >= spec.position_min - POSITION_SLACK)
+        assert np.all(samples <= spec.position_max + POSITION_SLACK)
+
+
+def _assert_not_carried_outside(spec, q, v, a) -> None:
+    """The state of an accepted plan can stay within PREFERRED_SLACK of the limits: a state whose
+    own motion carries it further out (`unavoidable_range`) is refused, not planned within the
+    slack meant for round-off."""
+    low, high = unavoidable_range(q, v, a, spec.acceleration_max, spec.jerk_max)
+    assert np.all(low >= np.minimum(q, spec.position_min) - PREFERRED_SLACK)
+    assert np.all(high <= np.maximum(q, spec.position_max) + PREFERRED_SLACK)
 
 
 @settings(max_examples=150, deadline=None)
@@ -349,10 +365,20 @@ def _assert_inside(timing: JointTiming, plan: CyclePlan) -> None:
     target_gap=st.floats(0.0, 0.05),
     upper=st.booleans(),
 )
+# Panda: joint2 at its lower limit, at rest, accelerating out of it at 0.79 rad/s^2 (a state
+# carried 2.3e-8 rad past the limit whatever the target): refused
+@example(seed=510509, gap=0.0, speed=0.0, target_gap=0.0, upper=False)
+# ALOHA: Ruckig raises RuckigError (no time-optimal profile for dof 7): a TrajectoryError
+@example(seed=1223058946, gap=4.353194101968967e-10, speed=0.0, target_gap=4.895082474174983e-10, upper=False)
+# Panda: the gripper can stop 6.9e-6 m inside; its time-optimal at-rest trajectory passes the
+# limit by 7.65e-8 m on the way to its target there (within POSITION_SLACK)
+@example(seed=3794941511, gap=0.0061259177843221825, speed=4.6633329889021714e-07,
+         target_gap=6.216366659018779e-15, upper=False)  # fmt: skip
 def test_guarded_plans_never_leave_the_position_limits(robot, seed, gap, speed, target_gap, upper):
     """States moving toward a limit from close by (any acceleration), targets on or near it:
-    a plan that JointTiming and the extrema guard accept stays inside the limits at every
-    servo setpoint and at 200 samples of the whole trajectory."""
+    a plan that JointTiming and the extrema guard accept stays inside the limits (within
+    POSITION_SLACK) at every servo setpoint and at 200 samples of the whole trajectory, and
+    starts from a state that is not carried past a limit whatever the target."""
     spec = robot.spec
     timing = JointTiming(spec)
     rng = np.random.default_rng(seed)
@@ -367,6 +393,35 @@ def test_guarded_plans_never_leave_the_position_limits(robot, seed, gap, speed, 
     plan = _guarded_plan(timing, ServoState(q=q, v=v, a=a, command=previous), target)
     if plan is not None:
         _assert_inside(timing, plan)
+        _assert_not_carried_outside(spec, q, v, a)
+
+
+def test_a_state_carried_past_a_limit_is_refused(panda):
+    """Joint 2 at its lower limit, at rest, accelerating out of it: every jerk-limited trajectory
+    passes the limit by 2 |a0|^3 / (3 j_max^2) = 2.3e-8 rad at the least, and Ruckig's at-rest
+    trajectory does exactly that. It lies within POSITION_SLACK but is no round-off: JointTiming
+    refuses the state instead of planning it within the slack meant for round-off."""
+    spec = panda.spec
+    a = np.array([8.877237400287823, -0.7876318955299177, 1.4603811764614738, 8.461471300464666,
+                  11.440220699082852, 18.510354337185607, 0.2281369958167545, 0.7669373788190583])  # fmt: skip
+    q = spec.position_min.copy()
+    state = ServoState(q=q, v=np.zeros(spec.n), a=a, command=q + spec.velocity_max * spec.control_period)
+    forced = 2 * abs(a[1]) ** 3 / (3 * spec.jerk_max[1] ** 2)
+    low, _ = unavoidable_range(q, state.v, a, spec.acceleration_max, spec.jerk_max)
+    assert low[1] == pytest.approx(q[1] - forced, abs=1e-15) and np.all(np.delete(low, 1) == np.delete(q, 1))
+    otg, inp, trajectory = Ruckig(spec.n), InputParameter(spec.n), Trajectory(spec.n)
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = spec.velocity_max, spec.acceleration_max, spec.jerk_max
+    inp.current_position, inp.current_velocity, inp.current_acceleration = q, state.v, a
+    inp.target_position, inp.target_velocity, inp.target_acceleration = q, np.zeros(spec.n), np.zeros(spec.n)
+    inp.synchronization = Synchronization.No
+    otg.calculate(inp, trajectory)
+    reached, _ = trajectory_position_range(trajectory)
+    assert PREFERRED_SLACK < q[1] - reached[1] < POSITION_SLACK
+    assert q[1] - reached[1] == pytest.approx(forced, rel=1e-6)
+    timing = JointTiming(spec)
+    for run in (lambda: timing.plan(state, q), lambda: timing.run_checked(state, q[None])):
+        with pytest.raises(TrajectoryError, match=r"carries \['joint2'\] past the position limits"):
+            run()
 
 
 @settings(max_examples=30, deadline=None)

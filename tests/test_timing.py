@@ -128,6 +128,33 @@ def test_a_gripper_resting_on_its_limit_is_planned_despite_ruckig_round_off(timi
     q_ref, _, _ = timing.setpoints(plan)
     assert np.all(q_ref >= spec.position_min - POSITION_SLACK) and np.all(q_ref <= spec.position_max + POSITION_SLACK)
     assert POSITION_SLACK <= 1e-6  # round-off, far below any joint encoder's resolution
+    # the next cycle starts there, at rest past the limit by that round-off: planned too (a state
+    # is refused only where its own motion carries it further out)
+    end = plan.end_state()
+    assert 0.0 < end.q[7] - spec.position_max[7] < POSITION_SLACK and abs(end.v[7]) < 1e-15
+    following = timing.plan(end, target)
+    assert np.all(timing.setpoints(following)[0] <= spec.position_max + POSITION_SLACK)
+
+
+def test_ruckig_failures_raise_trajectory_error(aloha):
+    """A state at the lower limits, at rest, accelerating at random (some out of the limits),
+    toward targets a few nanoradians inside: Ruckig finds no time-optimal profile for dof 7 and raises
+    its own RuckigError, which JointTiming reports as TrajectoryError, in `plan` and in
+    `run_checked` alike."""
+    spec = aloha.spec
+    width = spec.position_max - spec.position_min
+    rng = np.random.default_rng(1223058946)
+    q = spec.position_min + 4.353194101968967e-10 * width
+    rng.uniform(0.5, 1.0, spec.n)  # the velocities' draw of test_safety's property: zero speed here
+    a = rng.uniform(-1, 1, spec.n) * spec.acceleration_max
+    target = spec.position_min + 4.895082474174983e-10 * width
+    command = np.clip(target + spec.velocity_max * spec.control_period, spec.position_min, spec.position_max)
+    state = ServoState(q=q, v=np.zeros(spec.n), a=a, command=command)
+    timing = JointTiming(spec)
+    with pytest.raises(TrajectoryError, match="Ruckig failed"):
+        timing.plan(state, target)
+    with pytest.raises(TrajectoryError, match="Ruckig failed"):
+        timing.run_checked(state, target[None])
 
 
 def _outcome(fn):
