@@ -10,8 +10,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 import robots  # noqa: E402
+
+# Hypothesis: every run tries the same examples (derandomized: drawn from each test's own hash,
+# no example database replaying earlier failures), so that a run passes or fails by the code
+# alone, never by the draw. Cases found once stay as explicit @example. `--hypothesis-profile
+# explore` draws new examples on every run (and `--hypothesis-seed N` picks them) to hunt for
+# failures. No deadline in either: the machines are shared and loaded.
+settings.register_profile("deterministic", derandomize=True, database=None, deadline=None)
+settings.register_profile("explore", derandomize=False, deadline=None)
+settings.load_profile("deterministic")
 
 
 @pytest.fixture(scope="session", params=["panda", "aloha"])
