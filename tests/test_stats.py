@@ -182,15 +182,17 @@ def test_bad_handoff_cycles_raise(cycles, message):
         seam_ratios(np.zeros((10, 2)), np.array(cycles), W)
 
 
-def test_the_dev_and_test_episode_sets_are_disjoint():
+def test_the_named_episode_sets_are_disjoint():
+    from itertools import combinations
+
     from bicpo_wbc.evaluate import SEED_SETS, EvaluationError, seed_set
 
-    assert sorted(SEED_SETS) == ["dev", "test"]
-    dev, test = seed_set("dev"), seed_set("test")
-    assert dev != test
-    # episode i of a set draws from default_rng((seed, i)): no episode of one set is one of the other
+    assert sorted(SEED_SETS) == ["dev", "held-out", "preference", "test"]
+    assert len({seed_set(name) for name in SEED_SETS}) == 4
+    # episode i of a set draws from default_rng((seed, i)): no episode of one set is one of another
     first = {name: {tuple(np.random.default_rng([seed, i]).integers(0, 2**63, size=2)) for i in range(500)}
              for name, seed in SEED_SETS.items()}  # fmt: skip
-    assert len(first["dev"]) == len(first["test"]) == 500 and not first["dev"] & first["test"]
+    assert all(len(episodes) == 500 for episodes in first.values())
+    assert not any(first[a] & first[b] for a, b in combinations(SEED_SETS, 2))
     with pytest.raises(EvaluationError, match="seed set 'val'"):
         seed_set("val")
