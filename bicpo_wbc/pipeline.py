@@ -104,7 +104,7 @@ class PipelineConfig:
         dpo_episodes: full-length episodes whose requests each preference stage records, from
             the episode set "preference" (`bicpo_wbc.evaluate.SEED_SETS`, disjoint from dev
             and test), each a scene of its own.
-        dpo_steps: optimizer steps of every DPO and SFT run.
+        dpo_steps, dpo_lr: optimizer steps and AdamW learning rate of every DPO and SFT run.
         workers: processes that record demonstrations.
         corrections: correction episodes (`bicpo_wbc.corrections`) per round, added to the
             demonstrations every policy is then trained on; 0 trains them on the demonstrations
@@ -133,6 +133,7 @@ class PipelineConfig:
     size: ModelSize = ModelSize()
     dpo_episodes: int = 220
     dpo_steps: int = 600
+    dpo_lr: float = 5e-5
     workers: int = 2
     corrections: int = 720
     max_takeover: tuple[int, ...] = (15, 30, 40)
@@ -262,7 +263,7 @@ def preference_stage(
                          bundle.layout, n_objects=MAX_OBJECTS)  # fmt: skip
     energy = float(np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy])))
     beta = config.dpo_beta_scale / max(energy, 1e-6)  # energies at the sampler's own flow times
-    dpo = DPOConfig(steps=config.dpo_steps, seed=seed, beta=beta, progress=False)
+    dpo = DPOConfig(steps=config.dpo_steps, lr=config.dpo_lr, seed=seed, beta=beta, progress=False)
     report.update(beta=beta, lambda_plus=support_weight(pairs.confidence, beta), energy_taus=pairs.meta["energy_taus"])
     recipe = {"pipeline": _config_json(config), "seed": seed, "reference": str(reference),
               "reference_commit": bundle.commit, "replay": str(data), "preference_data": str(work)}  # fmt: skip
@@ -385,6 +386,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--host-steps", type=positive_int, default=defaults.host_steps)
     parser.add_argument("--host-lr", type=positive_float, default=defaults.host_lr)
     parser.add_argument("--dpo-steps", type=non_negative_int, default=defaults.dpo_steps)
+    parser.add_argument("--dpo-lr", type=positive_float, default=defaults.dpo_lr)
     parser.add_argument("--dpo-beta-scale", type=positive_float, default=defaults.dpo_beta_scale,
                         help="each preference stage's beta over its pairs' mean energy")
     parser.add_argument("--corrections", type=non_negative_int, default=defaults.corrections,
@@ -399,7 +401,7 @@ def main(argv: list[str] | None = None) -> None:
         bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,
                                   warmup_lr=args.warmup_lr, proprio=args.proprio,
                                   history_dropout=args.history_dropout),
-        host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps,
+        host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
         dpo_beta_scale=args.dpo_beta_scale, legato=not args.no_legato,
         corrections=args.corrections, correction_steps=args.correction_steps,
         ablations=not args.no_ablations,
