@@ -56,6 +56,7 @@ from bicpo_wbc.train.candidates import (
 )
 from bicpo_wbc.train.dpo import draw_energy_samples, mean_energy, pair_batch
 from controllers.ik import ChunkIK
+from controllers.safety import InvalidSeedError
 from policies.base import ChunkPolicy
 
 
@@ -96,7 +97,8 @@ def score_requests(
     batch_size: int = 32,
 ) -> RequestScores:  # fmt: skip
     """Draw `samples` chunks per request from `policy` (eval mode) with noises seeded
-    noise_seed(seed, r, j), map them (map_candidate) and score them (see the module docstring)."""
+    noise_seed(seed, r, j), map them (map_candidate) and score them (see the module docstring);
+    a request whose handoff state is not a safe IK seed has no valid sample."""
     if samples < 1:
         raise OfflineError(f"samples = {samples}, expected >= 1")
     policy.eval()
@@ -112,7 +114,10 @@ def score_requests(
         chunks = policy.sample(condition, noise=noise).reshape(len(index), M, H, d_a).numpy()
         for row, r in enumerate(index):
             for j in range(M):
-                targets = map_candidate(ik, requests, int(r), chunks[row, j], normalizer)
+                try:
+                    targets = map_candidate(ik, requests, int(r), chunks[row, j], normalizer)
+                except InvalidSeedError:  # an unsafe handoff state: the IK maps no chunk from it
+                    break
                 if targets is None:
                     continue
                 costs = continuation_costs(targets[0], requests.outgoing[r], scales)

@@ -95,7 +95,7 @@ def _parser() -> argparse.ArgumentParser:
         "--delay", default="3,4,5", type=parse_delay,
         help="inference delay k in control cycles: an int, a set '3,4,5' (default), or 'wallclock'",
     )  # fmt: skip
-    parser.add_argument("--episodes", default=10, type=positive_int, help="episodes per method (default 10)")
+    parser.add_argument("--episodes", default=30, type=positive_int, help="episodes per method (default 30)")
     parser.add_argument(
         "--seed", default=0, type=non_negative_int,
         help="seed of the episode set (default 0: the dev set of bicpo_wbc.evaluate.SEED_SETS)",

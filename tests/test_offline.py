@@ -80,3 +80,20 @@ def test_pair_energies_are_those_of_the_sampler_times(setup):
     assert plus == pair_energies(policy, pairs, requests, draws=4)[0] and plus > 0 and minus > 0
     # with the same draws at the sampler's times, the pairs' own reference energies are of the same scale
     assert 0.2 < plus / float(np.mean(pairs.preferred_energy)) < 5
+
+
+def test_a_request_from_an_unsafe_handoff_state_has_no_valid_sample(setup, monkeypatch):
+    from bicpo_wbc import offline
+    from controllers.safety import InvalidSeedError
+
+    policy, requests, ik, normalizer = setup
+    mapped = offline.map_candidate
+
+    def unsafe_first(ik, requests, request, chunk, normalizer):
+        if request == 0:
+            raise InvalidSeedError("seed brings a checked geom pair too close")
+        return mapped(ik, requests, request, chunk, normalizer)
+
+    monkeypatch.setattr(offline, "map_candidate", unsafe_first)
+    scores = score_requests(policy, requests, ik, normalizer, samples=2, seed=0)
+    assert not scores.valid[0].any() and scores.valid[1:].all() and np.isnan(scores.jump[0]).all()
