@@ -133,7 +133,7 @@ class PipelineConfig:
     size: ModelSize = ModelSize()
     dpo_episodes: int = 220
     dpo_steps: int = 600
-    dpo_lr: float = 5e-5
+    dpo_lr: float = 2e-4
     workers: int = 2
     corrections: int = 720
     max_takeover: tuple[int, ...] = (15, 30, 40)
