@@ -45,16 +45,9 @@ from bicpo_wbc.evaluate import CATASTROPHIC_JUMP, POLICY_SECONDS, seed_set
 from bicpo_wbc.runtime.bundle import load_bundle
 from bicpo_wbc.runtime.costs import continuation_costs, step_costs
 from bicpo_wbc.runtime.source import policy_ik_config
-from bicpo_wbc.train.candidates import (
-    PreferencePairs,
-    RequestBuffer,
-    load_parts,
-    map_candidate,
-    noise_seed,
-    record_requests,
-    seeded_noise,
-)
+from bicpo_wbc.train.candidates import PreferencePairs, load_parts, map_candidate, noise_seed, seeded_noise
 from bicpo_wbc.train.dpo import draw_energy_samples, mean_energy, pair_batch
+from bicpo_wbc.train.requests import RequestBuffer, record_requests
 from controllers.ik import ChunkIK
 from controllers.safety import InvalidSeedError
 from policies.base import ChunkPolicy

@@ -302,7 +302,8 @@ def _record_part(part: _PreferencePart) -> Path:
     level, so that worker processes can run it)."""
     from bicpo_wbc.evaluate import POLICY_SECONDS, seed_set
     from bicpo_wbc.runtime.source import policy_ik_config
-    from bicpo_wbc.train.candidates import build_preference_pairs, record_requests
+    from bicpo_wbc.train.candidates import build_preference_pairs
+    from bicpo_wbc.train.requests import record_requests
     from controllers.ik import ChunkIK
 
     bundle = load_bundle(part.reference, robot=part.robot)
@@ -331,7 +332,8 @@ def preference_data(
     part starting at episode e is seeded (seed, e).
     """
     from bicpo_wbc.evaluate import single_threaded, worker_context
-    from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer, join_parts
+    from bicpo_wbc.train.candidates import PreferencePairs, join_parts
+    from bicpo_wbc.train.requests import RequestBuffer
 
     folders = [work / f"part-{first:04d}" for first in range(0, episodes, PREFERENCE_PART)]
     missing = [

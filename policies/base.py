@@ -63,6 +63,12 @@ class PolicyBatch:
         return replace(self, **{k: v.to(device) for k, v in moved.items() if isinstance(v, torch.Tensor)})
 
 
+#: The PolicyBatch fields only training sets (the demonstrated chunk, the grounding referents).
+TRAINING_FIELDS = ("target", "referents")
+#: The PolicyBatch inputs of one request (every field but the training ones), in field order.
+INPUT_FIELDS = tuple(f.name for f in fields(PolicyBatch) if f.name not in TRAINING_FIELDS)
+
+
 class ChunkPolicy(nn.Module, abc.ABC):
     """A flow policy that generates action chunks (B, H, d_a).
 

@@ -1,7 +1,7 @@
 """Candidate pairs: recorded requests, seeded candidates, IK validity, the energy and margin filters,
 and the safetensors + JSON files."""
 
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -15,22 +15,19 @@ from bicpo_wbc.runtime.rollout import HandoffRollout
 from bicpo_wbc.sim import all_tasks, make_scene, scene_observer
 from bicpo_wbc.train.candidates import (
     CandidateConfig,
-    CandidateError,
     PreferencePairs,
-    RecordingSource,
-    RequestBuffer,
     energy_draws,
     map_candidate,
     rank_candidates,
-    record_requests,
     sample_candidates,
     seeded_noise,
 )
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
+from bicpo_wbc.train.requests import CandidateError, RecordingSource, RequestBuffer, record_requests
 from controllers.ik import ChunkIK
 from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
-from policies.base import PolicyBatch
+from policies.base import INPUT_FIELDS, PolicyBatch
 
 TINY = ModelSize(d_model=32, heads=2, layers=1)
 
@@ -199,6 +196,14 @@ class _Capture:
         self.requests.append(request)
         self.chunks.append(chunk)
         return chunk
+
+
+def test_the_request_buffer_holds_exactly_the_policy_input_fields():
+    """RequestBuffer spells its PolicyBatch fields out (a dataclass needs them): they must be
+    PolicyBatch's input fields, in order, and no training field."""
+    batch_fields = {f.name for f in fields(PolicyBatch)}
+    held = tuple(f.name for f in fields(RequestBuffer) if f.name in batch_fields)
+    assert held == INPUT_FIELDS and "delay" in held and "target" not in held
 
 
 def test_recording_source_records_each_request_in_the_executor(panda, tokenizer, ik, tmp_path):

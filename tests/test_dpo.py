@@ -13,13 +13,7 @@ import robots
 from bicpo_wbc.runtime.bundle import Bundle, load_bundle, save_bundle
 from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.train.batches import Frames, Pairs
-from bicpo_wbc.train.candidates import (
-    CandidateConfig,
-    PreferencePairs,
-    RequestBuffer,
-    build_preference_pairs,
-    record_requests,
-)
+from bicpo_wbc.train.candidates import CandidateConfig, PreferencePairs, build_preference_pairs
 from bicpo_wbc.train.dpo import (
     DPOConfig,
     DPOError,
@@ -36,6 +30,7 @@ from bicpo_wbc.train.dpo import (
     train_sft,
 )
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
+from bicpo_wbc.train.requests import RequestBuffer, record_requests
 from controllers.ik import ChunkIK
 from controllers.task_space import task_space_chunk
 from policies.base import ChunkPolicy, PolicyBatch

@@ -22,9 +22,10 @@ from bicpo_wbc.runtime.bundle import (
 )
 from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.sim import make_scene
-from bicpo_wbc.train.candidates import CandidateConfig, PreferencePairs, RequestBuffer
+from bicpo_wbc.train.candidates import CandidateConfig, PreferencePairs
 from bicpo_wbc.train.dpo import dpo_parameters
 from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
+from bicpo_wbc.train.requests import RequestBuffer
 from controllers.task_space import task_space_chunk
 from policies.bicpo_vla import BicpoVLA
 from policies.rtc import RTCConfig
@@ -129,9 +130,9 @@ def test_preference_data_in_parts_is_the_same_in_two_processes_and_resumes(tmp_p
     np.testing.assert_array_equal(parallel_requests.handoff_q, requests.handoff_q)
     np.testing.assert_array_equal(parallel.preferred_seed, pairs.preferred_seed)
     np.testing.assert_array_equal(parallel.preferred, pairs.preferred)
-    from bicpo_wbc.train import candidates as candidates_module
+    from bicpo_wbc.train import requests as requests_module
 
-    monkeypatch.setattr(candidates_module, "record_requests", None)  # nothing is recorded again
+    monkeypatch.setattr(requests_module, "record_requests", None)  # nothing is recorded again
     again_requests, again = pipeline.preference_data(reference, "panda", tmp_path / "work", **kwargs)
     np.testing.assert_array_equal(again.request, pairs.request)
     np.testing.assert_array_equal(again_requests.handoff_q, requests.handoff_q)

@@ -10,7 +10,6 @@ import torch
 from bicpo_wbc.data import load_dataset, write_dataset
 from bicpo_wbc.runtime.bundle import BundleError, load_bundle, save_bundle
 from bicpo_wbc.runtime.features import (
-    INPUT_FIELDS,
     ROTATION_STD_FLOOR,
     STD_FLOOR,
     Normalizer,
@@ -25,6 +24,7 @@ from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 from bicpo_wbc.train.referents import named_objects
 from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
+from policies.base import PolicyBatch
 from recorded import moving_episode
 
 
@@ -69,7 +69,7 @@ def test_pairs_hold_the_rolled_handoff_and_the_aligned_targets(dataset, panda):
 def eager_pairs(dataset, robot, tokenizer, normalizer, layout, request_stride, n_objects):
     """Every pair's PolicyBatch fields stacked (P, ...), built pair by pair from the module
     docstring's definitions: the reference the batches gathered from frames must equal."""
-    rollout, H, rows = HandoffRollout(robot), layout.horizon, {name: [] for name in (*INPUT_FIELDS, "target", "referents")}
+    rollout, H, rows = HandoffRollout(robot), layout.horizon, {f.name: [] for f in dataclasses.fields(PolicyBatch)}
     for episode in dataset.episodes:
         actions = episode.task_action if layout.action_space == "task" else episode.action
         ids, mask = tokenizer.encode([episode.instruction], length=layout.max_instruction)
@@ -121,6 +121,7 @@ def test_batches_gathered_from_frames_equal_the_pairs_built_one_by_one(
     index = np.random.default_rng(0).integers(0, len(pairs), 64)
     for chosen in (np.arange(len(pairs)), index):
         arrays, batch = pairs.arrays(chosen), pairs.batch(chosen)
+        assert list(arrays) == [f.name for f in dataclasses.fields(PolicyBatch)]
         for name, value in eager.items():
             assert arrays[name].dtype == value.dtype and np.array_equal(arrays[name], value[chosen]), name
             assert torch.equal(getattr(batch, name), torch.from_numpy(value[chosen])), name
@@ -266,7 +267,7 @@ def test_the_policy_source_builds_what_the_training_pairs_hold(panda, tmp_path, 
     from bicpo_wbc.runtime.executor import FixedDelay
     from bicpo_wbc.runtime.source import bundle_source, policy_ik_config
     from bicpo_wbc.sim import sample_task
-    from bicpo_wbc.train.candidates import RecordingSource
+    from bicpo_wbc.train.requests import RecordingSource
     from controllers.ik import ChunkIK
 
     scene, tokenizer = make_scene("panda"), suite_tokenizer("panda")

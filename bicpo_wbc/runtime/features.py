@@ -187,8 +187,3 @@ def _action_floor(stats: dict, column: str) -> np.ndarray:
         for offset in range(0, len(floor), ARM_DIM):
             floor[offset + 3 : offset + 9] = ROTATION_STD_FLOOR
     return floor
-
-
-#: The PolicyBatch inputs of one request (everything but the training target), in field order.
-INPUT_FIELDS = ("instruction", "instruction_mask", "visual", "visual_mask", "proprio", "executed", "history_mask",
-                "handoff", "prefix", "delay")  # fmt: skip

@@ -1,10 +1,7 @@
 """Same-fiber candidate pairs for BICPO's DPO stage (the paper's "Same-fiber candidate pairs" and
 "Continuation preference", eq:preference_cost).
 
-    1. RecordingSource answers the executor's requests with the reference policy (a PolicySource)
-       and records each one: the PolicyBatch it built, the last two outgoing joint commands
-       (u_{r+k-2}, u_{r+k-1}) and the rolled handoff joint state q_{r+k} -> RequestBuffer;
-       record_requests runs a bundle that way on its task suite.
+    1. bicpo_wbc.train.requests records the reference policy's requests -> RequestBuffer.
     2. sample_candidates draws N chunks per request under the request's one condition chi_{r,k}
        from N seeded noises, and their frozen reference energies, each the mean of
        `energy_draws` native energies at (tau, noise) draws shared by the request's candidates,
@@ -15,260 +12,38 @@
        J_cont in joint space and keeps pairs above the margin, with confidence q from the
        margin -> PreferencePairs.
 
-Both containers are stacked numpy arrays written as `arrays.safetensors` + `meta.json` in a
-directory; nothing is pickled. Shapes: R requests, N candidates, P pairs, H chunk length, d_a
-action dimension, n command channels; the PolicyBatch fields as in `policies.base.PolicyBatch`.
+PreferencePairs are stacked numpy arrays written as a RequestBuffer is (requests.save_arrays);
+nothing is pickled. Shapes: R requests, N candidates, P pairs, H chunk length, d_a action
+dimension, n command channels.
 """
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-import safetensors.numpy
 import torch
 
-from bicpo_wbc.episodes import run_episode
-from bicpo_wbc.errors import BicpoError
-from bicpo_wbc.runtime.bundle import Bundle
 from bicpo_wbc.runtime.costs import continuation_costs, prefer
-from bicpo_wbc.runtime.executor import ChunkRequest, RandomDelay
-from bicpo_wbc.runtime.features import INPUT_FIELDS, Normalizer
-from bicpo_wbc.runtime.source import PolicySource, bundle_source, policy_ik_config
-from bicpo_wbc.sim import make_scene, sample_task, scene_observer
+from bicpo_wbc.runtime.features import Normalizer
+from bicpo_wbc.train.requests import (
+    ENERGY_STREAM,
+    NOISE_STREAM,
+    CandidateError,
+    RequestBuffer,
+    array_fields,
+    check_rows,
+    load_arrays,
+    save_arrays,
+    stream_seed,
+)
 from controllers.ik import ChunkIK
 from controllers.safety import Clamp, InvalidChunkError, InvalidSeedError
-from policies.base import ChunkPolicy, PolicyBatch
+from policies.base import ChunkPolicy
 
-REQUESTS_FORMAT = "bicpo-wbc-requests/1"
 PAIRS_FORMAT = "bicpo-wbc-preference-pairs/1"
-
-#: Seed streams (the second SeedSequence key): candidate noise, energy draws, episode sampling.
-_NOISE_STREAM, _ENERGY_STREAM, _EPISODE_STREAM = 0, 1, 2
-
-
-class CandidateError(BicpoError, ValueError):
-    """Inconsistent requests, candidates or pairs, or a file that does not hold them; names the
-    bad value or the file."""
-
-
-# ---------------------------------------------------------------------------------- files
-
-
-def _save(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Path:
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    contiguous = {k: np.ascontiguousarray(v) for k, v in arrays.items()}
-    safetensors.numpy.save_file(contiguous, str(path / "arrays.safetensors"))
-    (path / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
-    return path
-
-
-def _load(path: str | Path, expected_format: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    path = Path(path)
-    try:
-        meta = json.loads((path / "meta.json").read_text())
-    except FileNotFoundError as exc:
-        raise CandidateError(f"{path / 'meta.json'}: missing") from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CandidateError(f"{path / 'meta.json'}: corrupt ({exc})") from exc
-    if not isinstance(meta, dict) or meta.get("format") != expected_format:
-        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-        raise CandidateError(f"{path / 'meta.json'}: format {found!r}, expected {expected_format!r}")
-    try:
-        arrays = safetensors.numpy.load_file(str(path / "arrays.safetensors"))
-    except FileNotFoundError as exc:
-        raise CandidateError(f"{path / 'arrays.safetensors'}: missing") from exc
-    except Exception as exc:  # safetensors raises its own SafetensorError and OSError variants
-        raise CandidateError(f"{path / 'arrays.safetensors'}: not a readable safetensors file ({exc})") from exc
-    return arrays, meta
-
-
-def _check_rows(name: str, arrays: dict[str, np.ndarray]) -> None:
-    """Raise CandidateError naming the first of `arrays` whose leading length differs."""
-    lengths = {k: v.shape[0] for k, v in arrays.items()}
-    first = next(iter(lengths.values()))
-    for key, length in lengths.items():
-        if length != first:
-            raise CandidateError(f"{name}.{key} has {length} rows, expected {first} like the other fields")
-
-
-def _arrays(container: Any) -> dict[str, np.ndarray]:
-    """The numpy fields of a dataclass instance, by name."""
-    values = {f.name: getattr(container, f.name) for f in fields(container)}
-    return {k: v for k, v in values.items() if isinstance(v, np.ndarray)}
-
-
-# ---------------------------------------------------------------------------------- requests
-
-
-@dataclass(frozen=True)
-class RequestBuffer:
-    """The reference policy's requests, stacked (R rows).
-
-    Attributes:
-        instruction .. delay: the PolicyBatch fields the policy was given (`policies.base`):
-            instruction (R, L) int64, instruction_mask (R, L) bool, visual (R, T, N_v, d_v),
-            visual_mask (R, T, N_v) bool, proprio (R, T, d_p), executed (R, T, n), history_mask
-            (R, T) bool, handoff (R, d_h), prefix (R, H, d_a), delay (R,) int64 (k); float32
-            where float.
-        outgoing: (R, 2, n) float64 (u_{r+k-2}, u_{r+k-1}), the last two outgoing joint commands.
-        handoff_q: (R, n) float64 q_{r+k}, the rolled handoff joint state (the IK seed).
-        cycle: (R,) int64 the request cycle r.
-        episode: (R,) int64 an id of the run the request came from.
-        alignment: "handoff" (chunks start at r + k) or "request" (at r: the first k entries are
-            skipped at the handoff).
-        action_space: "task" or "joint", the chunks' action space.
-    """
-
-    instruction: np.ndarray
-    instruction_mask: np.ndarray
-    visual: np.ndarray
-    visual_mask: np.ndarray
-    proprio: np.ndarray
-    executed: np.ndarray
-    history_mask: np.ndarray
-    handoff: np.ndarray
-    prefix: np.ndarray
-    delay: np.ndarray
-    outgoing: np.ndarray
-    handoff_q: np.ndarray
-    cycle: np.ndarray
-    episode: np.ndarray
-    alignment: Literal["handoff", "request"]
-    action_space: Literal["task", "joint"]
-
-    def __post_init__(self) -> None:
-        _check_rows("RequestBuffer", _arrays(self))
-        n = self.handoff_q.shape[-1]
-        if self.outgoing.shape[1:] != (2, n) or self.handoff_q.ndim != 2:
-            raise CandidateError(
-                f"outgoing {self.outgoing.shape} and handoff_q {self.handoff_q.shape}: expected (R, 2, n) and (R, n)"
-            )
-        if self.alignment not in ("handoff", "request") or self.action_space not in ("task", "joint"):
-            raise CandidateError(f"alignment {self.alignment!r} / action_space {self.action_space!r}: unknown")
-
-    def __len__(self) -> int:
-        return self.delay.shape[0]
-
-    def batch(self, index: np.ndarray) -> PolicyBatch:
-        """The requests at `index` (B,) as a PolicyBatch (torch), target None."""
-        rows = {k: np.ascontiguousarray(getattr(self, k)[index]) for k in INPUT_FIELDS}
-        return PolicyBatch(**{k: torch.from_numpy(v) for k, v in rows.items()})
-
-    def skip(self, index: int) -> int:
-        """Entries of request `index`'s chunks that execute before the handoff: k or 0."""
-        return int(self.delay[index]) if self.alignment == "request" else 0
-
-    @classmethod
-    def concatenate(cls, buffers: list["RequestBuffer"]) -> "RequestBuffer":
-        """One buffer of several (same alignment and action space), in order."""
-        if not buffers:
-            raise CandidateError("concatenate got no buffers")
-        kinds = {(b.alignment, b.action_space) for b in buffers}
-        if len(kinds) > 1:
-            raise CandidateError(f"buffers mix alignments / action spaces {sorted(kinds)}")
-        arrays = {k: np.concatenate([getattr(b, k) for b in buffers]) for k in _arrays(buffers[0])}
-        return cls(**arrays, alignment=buffers[0].alignment, action_space=buffers[0].action_space)
-
-    def save(self, path: str | Path) -> Path:
-        """Write the directory `path` (arrays.safetensors + meta.json); returns it."""
-        meta = {"format": REQUESTS_FORMAT, "alignment": self.alignment, "action_space": self.action_space}
-        return _save(path, _arrays(self), meta)
-
-    @classmethod
-    def load(cls, path: str | Path) -> "RequestBuffer":
-        """Read a buffer written by `save`, or raise CandidateError naming the file."""
-        arrays, meta = _load(path, REQUESTS_FORMAT)
-        try:
-            return cls(**arrays, alignment=meta["alignment"], action_space=meta["action_space"])
-        except (KeyError, TypeError) as exc:
-            raise CandidateError(f"{Path(path)}: corrupt request buffer ({type(exc).__name__}: {exc})") from exc
-
-
-class RecordingSource(PolicySource):
-    """A PolicySource that records every request it answers: the PolicyBatch it built, the last
-    two outgoing commands and the rolled handoff joint state (the IK seed).
-
-    Args: those of PolicySource, and `episode`, an id stored with every request (e.g. the task
-    episode's index).
-    """
-
-    def __init__(self, *args, episode: int = 0, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.episode = episode
-        self._rows: list[dict[str, np.ndarray]] = []
-
-    def batch(self, request: ChunkRequest) -> PolicyBatch:
-        if request.outgoing.shape[0] < 2:
-            k = request.outgoing.shape[0]
-            raise CandidateError(f"delay k = {k}: the costs need the last two outgoing commands (k >= 2)")
-        batch = super().batch(request)
-        row = {k: getattr(batch, k)[0].numpy() for k in INPUT_FIELDS}
-        row.update(outgoing=request.outgoing[-2:], handoff_q=request.handoff.handoff.q, cycle=np.int64(request.cycle),
-                   episode=np.int64(self.episode))  # fmt: skip
-        self._rows.append(row)
-        return batch
-
-    @property
-    def recorded(self) -> int:
-        """Requests recorded so far."""
-        return len(self._rows)
-
-    def buffer(self) -> RequestBuffer:
-        """The recorded requests so far."""
-        if not self._rows:
-            raise CandidateError("no request was recorded")
-        arrays = {k: np.stack([row[k] for row in self._rows]) for k in self._rows[0]}
-        layout = self.layout
-        return RequestBuffer(**arrays, alignment=layout.alignment, action_space=layout.action_space)
-
-
-def record_requests(
-    bundle: Bundle,
-    *,
-    episodes: int,
-    max_seconds: float,
-    seed: int = 0,
-    delays: tuple[int, ...] = (3, 4, 5),
-    first: int = 0,
-) -> RequestBuffer:
-    """Run a bundle's (reference) policy on its robot's task suite, as the evaluation runs it,
-    and record every request: per episode a seeded scene reset and a sampled feasible
-    instruction, run until it succeeds or `max_seconds` of simulated time have passed (full
-    length: a failing run's late requests are the states a policy drifts into), a request every
-    layout.stride cycles with k drawn from `delays`, chunks mapped by ChunkIK in the layout's
-    action space on the scene's table. Episode e (first, first + 1, ...) is seeded (seed, e)
-    and its requests carry episode = e, so that disjoint `first` ranges share no scene."""
-    if episodes < 1 or not max_seconds > 0 or not delays or min(delays) < 2 or first < 0:
-        raise CandidateError(f"episodes {episodes}, max_seconds {max_seconds}, delays {delays}, first {first}: "
-                             "need >= 1, > 0, all k >= 2, >= 0")  # fmt: skip
-    scene = make_scene(bundle.robot)
-    mapper = ChunkIK(scene.robot, policy_ik_config(bundle.robot), table=scene.table).mapper(
-        bundle.layout.action_space, accept_infeasible=True
-    )
-    buffers = []
-    for episode in range(first, first + episodes):
-        rng = np.random.default_rng([seed, episode])
-        scene.reset(rng)
-        task = sample_task(scene, rng)
-        sources: list[RecordingSource] = []
-
-        def factory(scene, task, rng, episode=episode, sources=sources):
-            sources.append(bundle_source(bundle, scene_observer(scene), scene.robot, task.instruction,
-                                         seed=_seed(seed, _EPISODE_STREAM, episode), source_class=RecordingSource,
-                                         episode=episode))  # fmt: skip
-            return sources[-1]
-
-        delay = RandomDelay(tuple(delays), np.random.default_rng([seed, episode, 1]))
-        run_episode(scene, task, factory, mapper, delay, bundle.layout.stride, max_seconds, rng)
-        buffers += [source.buffer() for source in sources if source.recorded]
-    if not buffers:
-        raise CandidateError(f"{episodes} episodes recorded no request")
-    return RequestBuffer.concatenate(buffers)
 
 
 # ---------------------------------------------------------------------------------- candidates
@@ -321,13 +96,9 @@ class CandidateConfig:
             raise CandidateError(f"margin_scale = {self.margin_scale}, expected finite and > 0")
 
 
-def _seed(*keys: int) -> int:
-    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
-
-
 def noise_seed(seed: int, request: int, candidate: int) -> int:
     """The seed of candidate `candidate`'s noise for request `request` under run seed `seed`."""
-    return _seed(seed, _NOISE_STREAM, request, candidate)
+    return stream_seed(seed, NOISE_STREAM, request, candidate)
 
 
 def seeded_noise(seed: int, H: int, d_a: int) -> torch.Tensor:
@@ -348,7 +119,7 @@ def energy_draws(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Request `request`'s shared draws: tau (draws,) float32 cycled over `taus` from a seeded
     offset (cycled_taus) and noise (draws, H, d_a)."""
-    generator = torch.Generator().manual_seed(_seed(seed, _ENERGY_STREAM, request))
+    generator = torch.Generator().manual_seed(stream_seed(seed, ENERGY_STREAM, request))
     offset = torch.randint(len(taus), (1,), generator=generator)
     tau = cycled_taus(taus, draws, offset)[:, 0].float()
     return tau, torch.randn((draws, H, d_a), generator=generator)
@@ -432,7 +203,7 @@ class PreferencePairs:
     meta: dict[str, Any]
 
     def __post_init__(self) -> None:
-        _check_rows("PreferencePairs", _arrays(self))
+        check_rows("PreferencePairs", array_fields(self))
         if self.preferred.shape != self.rejected.shape or self.preferred.ndim != 3:
             shapes = f"preferred {self.preferred.shape} and rejected {self.rejected.shape}"
             raise CandidateError(f"{shapes}: expected (P, H, d_a) both")
@@ -461,7 +232,7 @@ class PreferencePairs:
         if len(taus) > 1:
             raise CandidateError(f"pair parts scored at different flow times {sorted(taus)}")
         offsets = np.concatenate([[0], np.cumsum(requests)[:-1]]).astype(np.int64)
-        arrays = {k: np.concatenate([getattr(p, k) for p in parts]) for k in _arrays(parts[0])}
+        arrays = {k: np.concatenate([getattr(p, k) for p in parts]) for k in array_fields(parts[0])}
         arrays["request"] = np.concatenate([p.request + offset for p, offset in zip(parts, offsets)])
         dropped = {k: sum(p.meta["dropped"][k] for p in parts) for k in parts[0].meta["dropped"]}
         meta = {**parts[0].meta, "dropped": dropped, "requests": int(sum(requests))}
@@ -469,12 +240,12 @@ class PreferencePairs:
 
     def save(self, path: str | Path) -> Path:
         """Write the directory `path` (arrays.safetensors + meta.json); returns it."""
-        return _save(path, _arrays(self), {"format": PAIRS_FORMAT, **self.meta})
+        return save_arrays(path, array_fields(self), {"format": PAIRS_FORMAT, **self.meta})
 
     @classmethod
     def load(cls, path: str | Path) -> "PreferencePairs":
         """Read pairs written by `save`, or raise CandidateError naming the file."""
-        arrays, meta = _load(path, PAIRS_FORMAT)
+        arrays, meta = load_arrays(path, PAIRS_FORMAT)
         meta.pop("format")
         try:
             return cls(**arrays, meta=meta)

@@ -64,7 +64,8 @@ from tqdm import tqdm
 
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.train.batches import Pairs
-from bicpo_wbc.train.candidates import PreferencePairs, RequestBuffer, cycled_taus
+from bicpo_wbc.train.candidates import PreferencePairs, cycled_taus
+from bicpo_wbc.train.requests import RequestBuffer
 from policies.base import ChunkPolicy, PolicyBatch
 from policies.bicpo_vla import BicpoVLA
 from policies.flow_matching import FlowMatchingPolicy
