@@ -122,12 +122,15 @@ def score_requests(
 
 @dataclass(frozen=True)
 class PolicySummary:
-    """One policy's means over the compared requests: J_jump, J_trend (rad^2), the median seam
-    ratio over valid samples, the share of valid samples with J_jump > CATASTROPHIC_JUMP and the
-    share of valid samples overall."""
+    """One policy's means over the compared requests: J_jump, J_trend (rad^2), the J_jump of the
+    best of its M samples by J_cont (`best_of_jump`: what picking among the samples online would
+    reach, the upper bound a preference stage distils), the median seam ratio over valid
+    samples, the share of valid samples with J_jump > CATASTROPHIC_JUMP and the share of valid
+    samples overall."""
 
     jump: float
     trend: float
+    best_of_jump: float
     seam_median: float
     catastrophic: float
     valid: float
@@ -158,9 +161,12 @@ class OfflineComparison:
 def _summary(scores: RequestScores, keep: np.ndarray) -> PolicySummary:
     valid = scores.valid[keep]
     jump = scores.jump[keep][valid]
+    cont = np.where(valid, scores.jump[keep] + scores.trend[keep], np.inf)  # eq:preference_cost, lambdas 1
+    best = scores.jump[keep][np.arange(cont.shape[0]), np.argmin(cont, axis=1)]
     return PolicySummary(
         jump=float(np.mean(_request_means(scores.jump, scores.valid)[keep])),
         trend=float(np.mean(_request_means(scores.trend, scores.valid)[keep])),
+        best_of_jump=float(np.mean(best)),
         seam_median=float(np.median(scores.seam[keep][valid])),
         catastrophic=float(np.mean(jump > CATASTROPHIC_JUMP)),
         valid=float(np.mean(scores.valid)),
@@ -245,11 +251,12 @@ def comparison_table(result: OfflineComparison, names: tuple[str, str]) -> str:
         (f"{result.requests} held-out requests from {result.episodes} episodes, the same noises for both policies; "
          "ratios with 95% paired bootstrap intervals over episodes"),
         "",
-        "| policy | J_jump | J_trend | seam ratio (median) | J_jump > 0.05 | valid samples |",
-        "|---|---|---|---|---|---|",
+        "| policy | J_jump | J_trend | J_jump, best of M by J_cont | seam ratio (median) | J_jump > 0.05 | valid samples |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, s in zip(names, (result.reference, result.policy)):
-        lines.append(f"| {name} | {s.jump:.3e} | {s.trend:.3e} | {s.seam_median:.2f} | {s.catastrophic:.2%} | "
+        lines.append(f"| {name} | {s.jump:.3e} | {s.trend:.3e} | {s.best_of_jump:.3e} | {s.seam_median:.2f} | "
+                     f"{s.catastrophic:.2%} | "
                      f"{s.valid:.1%} |")  # fmt: skip
     j, t = result.jump_ratio, result.trend_ratio
     ratios = (f"{names[1]} / {names[0]}: J_jump x{j.estimate:.3f} [{j.low:.3f}, {j.high:.3f}], "

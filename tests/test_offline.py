@@ -54,6 +54,9 @@ def test_a_policy_against_itself_is_exactly_one_and_a_changed_one_is_not(setup):
     assert same.jump_ratio.estimate == 1.0 and same.trend_ratio.estimate == 1.0
     assert same.requests == 6 and same.episodes == 3
     assert same.reference == same.policy
+    picked = [scores.jump[r, np.argmin(scores.jump[r] + scores.trend[r])] for r in range(6)]  # best of 3 by J_cont
+    assert same.reference.best_of_jump == pytest.approx(np.mean(picked), rel=1e-12)
+    assert same.reference.best_of_jump < same.reference.jump + same.reference.trend
     other = score_requests(policy, requests, ik, normalizer, samples=3, seed=5)  # other noise
     assert compare_offline(scores, other, requests.episode, resamples=200).jump_ratio.estimate != 1.0
 

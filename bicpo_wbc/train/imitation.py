@@ -199,7 +199,7 @@ def train(
         policy.load_state_dict(load_bundle(out / "imitation", robot=robot_name, kind="bicpo").policy.state_dict())
         written["imitation"] = out / "imitation"
         stages = stages[1:]
-    recipe = {"data": str(data), "episodes": _episode_count(data), "seed": seed, "batch_size": batch_size,
+    recipe = {"data": str(data), "episodes": int(pairs.frames.start.size), "seed": seed, "batch_size": batch_size,
               "history_dropout": history_dropout, "size": dataclasses.asdict(size), "variant": variant or {}}  # fmt: skip
     for fit in stages:
         bundle_dir = out / ("imitation" if fit.name == "imitation" and kind == "bicpo" else "final")
@@ -208,10 +208,6 @@ def train(
                                        progress=progress, history_dropout=history_dropout, recipe=recipe)  # fmt: skip
     return written
 
-
-def _episode_count(data: Path) -> int:
-    """Episodes of the dataset at `data` (its info.json)."""
-    return int(load_dataset(data, with_stats=False).info["total_episodes"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,7 +325,7 @@ def continue_training(
     fit = _StageFit(stage, _without_handoff if imitation else (lambda p: p), not imitation, steps, lr, trains)
     bundle_dir = out / ("imitation" if imitation else "final")
     recipe = {"continued_from": str(source), "source_recipe": bundle.recipe, "source_commit": bundle.commit,
-              "data": str(data), "episodes": _episode_count(data), "seed": seed, "batch_size": batch_size,
+              "data": str(data), "episodes": int(pairs.frames.start.size), "seed": seed, "batch_size": batch_size,
               "history_dropout": history_dropout}  # fmt: skip
     return _fit_stage(bundle.policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, "bicpo",
                       bundle.tokenizer, bundle.normalizer, bundle.layout, batch_size=batch_size, seed=seed,
