@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import hashlib
 import json
 import shutil
 import time
@@ -46,6 +47,7 @@ from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_i
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
+from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.runtime.bundle import (
     load_bundle,
     save_derived,
@@ -332,6 +334,47 @@ def _record_part(part: _PreferencePart) -> Path:
     return part.folder
 
 
+class PreferenceDataError(BicpoError):
+    """A preference work folder holds parts recorded under another reference or settings."""
+
+
+#: The file in a preference work folder that names what its parts were recorded from.
+PROVENANCE_FILE = "provenance.json"
+
+
+def bundle_digest(path: Path) -> str:
+    """SHA-256 over the files of the bundle at `path` (relative names and contents, its
+    preference report left out) and, for an RTC bundle, over its host's as well: two bundles
+    with the same digest sample the same chunks."""
+    digest, folders = hashlib.sha256(), [Path(path)]
+    host = json.loads((Path(path) / "bundle.json").read_text()).get("host")
+    if isinstance(host, str):
+        folders.append(Path(path) / host)
+    for folder in folders:
+        for file in sorted(f for f in folder.rglob("*") if f.is_file() and f.name != "preference.json"):
+            digest.update(file.relative_to(folder).as_posix().encode() + b"\0" + file.read_bytes())
+    return digest.hexdigest()
+
+
+def _claim_work_folder(work: Path, provenance: dict) -> None:
+    """Record `provenance` in `work` (PROVENANCE_FILE), or check it against the one recorded
+    there, so that a stage resumes only on parts from the same reference bundle, robot, seed and
+    candidate settings. Raises PreferenceDataError for parts recorded otherwise or of unknown
+    origin; it removes nothing."""
+    file, provenance = work / PROVENANCE_FILE, json.loads(json.dumps(provenance))
+    if file.is_file():
+        recorded = json.loads(file.read_text())
+        if recorded != provenance:
+            changed = sorted(k for k in provenance.keys() | recorded.keys() if recorded.get(k) != provenance.get(k))
+            raise PreferenceDataError(f"{work}: its parts were recorded with another {', '.join(changed)} "
+                                      f"({file}); move the folder away to record afresh")  # fmt: skip
+        return
+    if work.is_dir() and any(work.glob("part-*")):
+        raise PreferenceDataError(f"{work}: parts of unknown origin (no {PROVENANCE_FILE}); move the folder away")
+    work.mkdir(parents=True, exist_ok=True)
+    file.write_text(json.dumps(provenance, indent=2) + "\n")
+
+
 def preference_data(
     reference: Path, robot: str, work: Path, *, episodes: int, seed: int, candidates: CandidateConfig, workers: int = 1
 ):  # fmt: skip
@@ -339,7 +382,9 @@ def preference_data(
     recorded in parts of PREFERENCE_PART episodes under `work/part-XXXX/` (requests and pairs
     each; missing parts in `workers` processes, torch on one thread each), so that an
     interrupted stage resumes at its missing parts; returns their concatenation in order
-    (`join_parts`), the same for any `workers`.
+    (`join_parts`), the same for any `workers`. The folder records the reference's
+    `bundle_digest`, the robot, seed and candidate settings (PROVENANCE_FILE): resuming under
+    any other raises PreferenceDataError.
 
     Episode e is the full-length run of the evaluation's episode e of the set "preference"
     plus `seed` (`record_requests`, `bicpo_wbc.evaluate.SEED_SETS`); the candidate noise of the
@@ -349,6 +394,8 @@ def preference_data(
     from bicpo_wbc.train.candidates import PreferencePairs, join_parts
     from bicpo_wbc.train.requests import RequestBuffer
 
+    _claim_work_folder(work, {"robot": robot, "seed": seed, "candidates": dataclasses.asdict(candidates),
+                              "reference": bundle_digest(reference)})  # fmt: skip
     folders = [work / f"part-{first:04d}" for first in range(0, episodes, PREFERENCE_PART)]
     missing = [
         _PreferencePart(reference, robot, folder, first, min(PREFERENCE_PART, episodes - first), seed, candidates)

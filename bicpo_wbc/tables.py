@@ -43,17 +43,22 @@ HANDOFF_ROWS = (
     ("BICPO-VLA (warm-up, no DPO)", "bicpo-warmup", "replace"),
     ("BICPO-VLA (chosen-only SFT)", "bicpo-sft", "replace"),
     ("BICPO-VLA (imitation only)", "bicpo-imitation", "replace"),
+    ("BICPO-VLA (imitation only), best-of-4", "bicpo-imitation", "replace", 4),
     ("flow matching, naive async", "flow-matching", "replace"),
     ("flow matching, overlap blend 0.3/0.7", "flow-matching", "blend"),
     ("flow matching, temporal ensembling", "flow-matching", "ensemble"),
     ("flow matching (chosen-only SFT)", "flow-matching-sft", "replace"),
     ("flow matching (continuity DPO)", "flow-matching-dpo", "replace"),
+    ("flow matching, best-of-4", "flow-matching", "replace", 4),
     ("RTC", "rtc", "replace"),
     ("RTC (chosen-only SFT)", "rtc-sft", "replace"),
     ("RTC (continuity DPO)", "rtc-dpo", "replace"),
     ("Legato", "legato", "replace"),
     ("Legato (chosen-only SFT)", "legato-sft", "replace"),
     ("Legato (continuity DPO)", "legato-dpo", "replace"),
+    ("training-time RTC", "training-rtc", "replace"),
+    ("training-time RTC (chosen-only SFT)", "training-rtc-sft", "replace"),
+    ("training-time RTC (continuity DPO)", "training-rtc-dpo", "replace"),
 )
 #: Tables 1 and 5 trace each base policy beside its continuity-DPO version.
 TRACE_PAIRS = (
@@ -61,10 +66,11 @@ TRACE_PAIRS = (
     ("flow matching, naive async", "flow matching (continuity DPO)"),
     ("RTC", "RTC (continuity DPO)"),
     ("Legato", "Legato (continuity DPO)"),
+    ("training-time RTC", "training-time RTC (continuity DPO)"),
 )
 #: Table 2 and 3 rows: BICPO-VLA and each host, as deployed.
 DELAY_ROWS = (("BICPO-VLA (DPO)", "bicpo"), ("flow matching, naive async", "flow-matching"), ("RTC", "rtc"),
-              ("Legato", "legato"))  # fmt: skip
+              ("Legato", "legato"), ("training-time RTC", "training-rtc"))  # fmt: skip
 #: Table 4 rows: the ablation variants of `bicpo_wbc.pipeline.ABLATIONS`, trained at one budget.
 ABLATION_ROWS = (
     ("Full (instruction at visual query)", "ablation-full"),

@@ -3,6 +3,7 @@ are kept, and continuity-DPO and chosen-only SFT bundles are written from the sa
 changing only the parameters DPO may change."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -42,10 +43,10 @@ def demos(tmp_path_factory):
     return write_dataset(root, [moving_episode(scene, s) for s in range(2)], robot="panda", fps=20.0)
 
 
-def _reference(kind: str, path):
+def _reference(kind: str, path, seed: int = 0):
     """An untrained tiny bundle whose chunks stay within millimetres of the home pose (reachable)."""
     robot, tokenizer = robots.load_robot("panda"), suite_tokenizer("panda")
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     layout = PairLayout(alignment="handoff" if kind == "bicpo" else "request")
     policy = make_policy("flow-matching" if kind == "rtc" else kind, robot, layout, tokenizer, TINY)
     n, home = robot.spec.n, task_space_chunk(robot, robot.spec.home[None])[0]
@@ -125,7 +126,7 @@ def test_preference_data_in_parts_is_the_same_in_two_processes_and_resumes(tmp_p
     candidates = CandidateConfig(margin=1e-6)
     kwargs = dict(episodes=2, seed=0, candidates=candidates)
     requests, pairs = pipeline.preference_data(reference, "panda", tmp_path / "work", **kwargs)
-    assert sorted(p.name for p in (tmp_path / "work").iterdir()) == ["part-0000", "part-0001"]
+    assert sorted(p.name for p in (tmp_path / "work").iterdir()) == ["part-0000", "part-0001", pipeline.PROVENANCE_FILE]
     assert set(requests.episode.tolist()) == {0, 1} and len(pairs) > 0
     assert pairs.request.max() < len(requests) and (requests.episode[pairs.request] == 1).any()  # rows shifted
     # each part in its own worker process: the same requests and pairs
@@ -139,6 +140,30 @@ def test_preference_data_in_parts_is_the_same_in_two_processes_and_resumes(tmp_p
     again_requests, again = pipeline.preference_data(reference, "panda", tmp_path / "work", **kwargs)
     np.testing.assert_array_equal(again.request, pairs.request)
     np.testing.assert_array_equal(again_requests.handoff_q, requests.handoff_q)
+
+
+def test_preference_data_resumes_only_on_parts_of_the_same_reference(tmp_path, monkeypatch):
+    first = _reference("bicpo", tmp_path / "first")
+    other = _reference("bicpo", tmp_path / "other", seed=1)
+    assert pipeline.bundle_digest(first) == pipeline.bundle_digest(first)
+    assert pipeline.bundle_digest(first) != pipeline.bundle_digest(other)
+    from bicpo_wbc.train import requests as requests_module
+
+    monkeypatch.setattr(requests_module, "record_requests", None)  # the checks come before any recording
+    kwargs = dict(episodes=1, seed=0, candidates=CandidateConfig(margin=1e-6))
+    work = tmp_path / "work"
+    with pytest.raises(TypeError):  # the claim is written, then recording starts (and fails here)
+        pipeline.preference_data(first, "panda", work, **kwargs)
+    recorded = json.loads((work / pipeline.PROVENANCE_FILE).read_text())
+    assert recorded["reference"] == pipeline.bundle_digest(first) and recorded["robot"] == "panda"
+    with pytest.raises(pipeline.PreferenceDataError, match="another reference"):
+        pipeline.preference_data(other, "panda", work, **kwargs)
+    with pytest.raises(pipeline.PreferenceDataError, match="another candidates, seed"):
+        pipeline.preference_data(first, "panda", work, **{**kwargs, "seed": 1, "candidates": CandidateConfig()})
+    unknown = tmp_path / "unknown"
+    (unknown / "part-0000").mkdir(parents=True)
+    with pytest.raises(pipeline.PreferenceDataError, match="unknown origin"):
+        pipeline.preference_data(first, "panda", unknown, **kwargs)
 
 
 def test_a_derived_bundle_keeps_everything_but_the_weights(tmp_path):
