@@ -11,8 +11,8 @@ phase's ends or where v(t) = v0 + a0 t + j t^2 / 2 = 0.
 
 Copying the profiles out of Ruckig costs more than that arithmetic, so a caller first bounds the
 range with `position_range_bound` (`piece_range_bound` in the layout of the rollout's hot path),
-from a few states of the trajectory that `Trajectory.at_time` gives for all degrees of freedom at
-once, and computes the exact range only for the degrees of freedom whose bound reaches a limit.
+from a few positions of the trajectory that `Trajectory.at_time` gives for all degrees of freedom
+at once, and computes the exact range only for the degrees of freedom whose bound reaches a limit.
 
 Why the bound holds. Every phase of a Ruckig position trajectory keeps |a| <= max(a_max, |a0|),
 a0 its initial acceleration: the braking pre-phase ramps an initial acceleration beyond a_max down
@@ -20,26 +20,26 @@ to it and then holds it, or brakes the velocity at -a_max (Ruckig's `BrakeProfil
 seven-phase profile is accepted only with its acceleration plateaus a[1], a[3], a[5] within
 a_max + 1e-12 and its final acceleration within 1e-10 of the target's (zero here), and its
 acceleration is linear in between (`Profile::check`); after its own profile a degree of freedom
-keeps its final acceleration. `acceleration_bound` A adds `A_SLACK` for those tolerances. So over
-any stretch of the trajectory of duration D, from (p0, v0) to (pf, vf) as `at_time` integrates
-them, v0 - A t <= v(t) <= v0 + A t and vf - A (D - t) <= v(t) <= vf + A (D - t), and integrating,
+keeps its final acceleration. `acceleration_bound` A adds `A_SLACK` for those tolerances. So on
+any piece of the trajectory of duration h, between the positions p0 and ph that `at_time` gives at
+its ends, g(t) = p(t) - p0 - (ph - p0) t / h vanishes at both ends and g'' = a >= -A; then
+phi(t) = g(t) - A t (h - t) / 2 has phi'' = a + A >= 0 (phi' is continuous, v being so, and
+nondecreasing), so phi is convex, phi <= max(phi(0), phi(h)) = 0, and
 
-    p(t) <= F(t) = p0 + v0 t + A t^2 / 2,        p(t) <= G(t) = pf - vf (D - t) + A (D - t)^2 / 2.
+    p(t) <= p0 + (ph - p0) t / h + A t (h - t) / 2 <= max(p0, ph) + A h^2 / 8;
 
-F - G is linear in t with slope v0 - vf + A D > 0 (the velocity cannot change by more than A D),
-so it changes sign once, at t*; below t* the smaller of the two convex functions is F, above it
-G, and a convex function peaks at an end of an interval: max p <= max(p0, pf, F(t*)) when t* lies
-in [0, D], and max p <= max(p0, pf) when it does not: max(p0, pf, F(t*)) bounds p either way.
-The lower bound is the mirror image. The excursion beyond the ends is about A D^2 / 8, so
-splitting a trajectory into S pieces between states sampled with `at_time` divides it by S^2.
-The bound does not use v_max: Ruckig's profile may exceed it at the start when both v0 and a0
-are high. Its round-off (about 1e-15 rad) lies far inside the slack that the exact check allows
-beyond a limit, so a degree of freedom the bound keeps inside a limit also passes the exact check.
+the mirror image, -p, gives p(t) >= min(p0, ph) - A h^2 / 8. Splitting a trajectory of duration D
+into S pieces between positions sampled with `at_time` divides the excursion A D^2 / 8 by S^2.
+The bound uses neither the velocities nor v_max (Ruckig's profile may exceed v_max at the start
+when both v0 and a0 are high). Its round-off (about 1e-15 rad) lies far inside the slack that the
+exact check allows beyond a limit, so a degree of freedom the bound keeps inside a limit also
+passes the exact check.
 """
 
 from __future__ import annotations
 
-import itertools
+import functools
+import struct
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -48,11 +48,16 @@ from ruckig import Trajectory
 _EPS = 1e-12
 #: Relative slack on the acceleration bound: Ruckig's tolerances (1e-10 absolute at most).
 A_SLACK = 1e-6
-_MIRROR = np.array([1.0, -1.0])
 #: The signs of the root in the two zeros (-a0 +- root) / jerk of a phase's velocity.
 _ROOT_SIGNS = np.array([1.0, -1.0])[:, None, None]
 #: Phases per degree of freedom in `profile_phases`: seven profile phases, two braking pre-phases.
 PHASES = 9
+#: Where a profile's fields p (8), v (8), a (8), j (7), t (7) start when laid end to end.
+_FIELD_STARTS = (0, 8, 16, 24, 31)
+_PROFILE_FLOATS = 38
+#: Index (5, PHASES) into those fields of each slot of `profile_phases`: the seven phases, then
+#: the first phase again in both braking slots.
+_SLOTS = np.array([[start + (k if k < 7 else 0) for k in range(PHASES)] for start in _FIELD_STARTS])
 
 
 def acceleration_bound(a0: np.ndarray, a_max: np.ndarray) -> np.ndarray:
@@ -107,57 +112,37 @@ def position_range_bound(
     module docstring for the proof: the bound of each of the S pieces between two samples).
 
     Args:
-        samples: (..., S + 1, 2, n) position and velocity at times 0, h, ..., S h.
+        samples: (..., S + 1, n) positions at times 0, h, ..., S h.
         step: (...,) h (s).
         accel: (..., n) bound on |a| (`acceleration_bound`).
 
     Returns:
-        low, high: (..., n). A degree of freedom whose premise |v(t) - v(t + h)| < accel h fails
-        on some piece (Ruckig broke its own acceleration limit) gets (-inf, inf), so that the
-        caller checks it exactly.
+        low, high: (..., n).
     """
-    *batch, times, _, n = samples.shape
-    states = samples.reshape(-1, times, 2, n).transpose(2, 1, 0, 3).reshape(2 * times, -1)
-    columns = states.shape[1]
-    top = piece_range_bound(
-        states,
-        np.repeat(np.reshape(step, -1), n),
-        np.broadcast_to(accel, (*batch, n)).reshape(columns),
-    ).max(axis=1)
-    top = top.reshape(2, *batch, n)
-    return -top[1], top[0]
+    *batch, times, n = samples.shape
+    positions = np.moveaxis(samples, -2, 0).reshape(times, -1)
+    spread = np.repeat(np.reshape(step, -1) ** 2 * 0.125, n)
+    low, high = piece_range_bound(positions, spread, np.broadcast_to(accel, (*batch, n)).reshape(-1))
+    return low.reshape(*batch, n), high.reshape(*batch, n)
 
 
-def piece_range_bound(states: np.ndarray, step: np.ndarray, accel: np.ndarray) -> np.ndarray:
-    """The bound of `position_range_bound` on each piece, in the layout that the hot path builds
-    without copies: m independent stretches (a degree of freedom of a trajectory each), one per
-    column, so that every operation runs over whole contiguous rows.
+def piece_range_bound(
+    positions: np.ndarray, spread: np.ndarray, accel: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The bound of `position_range_bound` in the layout that the hot path builds without copies:
+    m independent stretches (a degree of freedom of a trajectory each), one per column, so that
+    every operation runs over whole contiguous rows.
 
     Args:
-        states: (2 (S + 1), m) positions at times 0, h, ..., S h, then the velocities at those
-            times.
-        step: (m,) h of each stretch (s).
+        positions: (S + 1, m) positions at times 0, h, ..., S h.
+        spread: (m,) h^2 / 8 of each stretch (s^2).
         accel: (m,) bound on |a| over each stretch (`acceleration_bound`).
 
     Returns:
-        (2, S, m): on each piece, a bound on the highest x, then one on the highest -x (minus the
-        lowest x); inf on every piece of a stretch whose premise fails on one of them.
+        low, high: (m,), the lowest and highest sample beyond which no piece reaches.
     """
-    pieces = states.shape[0] // 2 - 1
-    # the upper bounds of x and of -x at once, on a leading axis of length 2
-    mirrored = states * _MIRROR[:, None, None]
-    p0, pf = mirrored[:, :pieces], mirrored[:, 1 : pieces + 1]
-    v0, vf = mirrored[:, pieces + 1 : -1], mirrored[:, pieces + 2 :]
-    half = accel * 0.5
-    half_swing = half * step  # A h / 2
-    slope = v0 - vf + (half_swing + half_swing)  # of F - G, positive when the premise holds
-    # t* where F = G, (pf - p0 - vf h + A h^2 / 2) / slope: max(p0, pf, F(t*)) bounds p whether
-    # t* lies in [0, h] or not
-    t = (pf - p0 - step * (vf - half_swing)) / slope
-    top = np.maximum(np.maximum(p0, pf), p0 + t * (v0 + t * half))
-    if not (slope > 0.0).all():
-        top[:, :, ~(slope > 0.0).all(axis=(0, 1))] = np.inf
-    return top
+    excursion = accel * spread
+    return np.minimum.reduce(positions, axis=0) - excursion, np.maximum.reduce(positions, axis=0) + excursion
 
 
 def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.ndarray:
@@ -168,42 +153,43 @@ def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.
 
     The seven profile phases always count (a zero-length one is its start point); a braking
     pre-phase counts only when it lasts (an unused one holds no state): in its slot stands a copy
-    of a phase that counts, which adds no new point to the range.
+    of the first profile phase, which adds no new point to the range.
 
-    The array is a view of one laid out field by field, (5, m, PHASES), so that each field is
-    contiguous for `phase_position_range`.
+    Each profile's fields are read once, as Ruckig returns them (p, v, a with the end state,
+    j and t), copied into numpy at once, and spread into their slots by one gather.
     """
-    # one flat list per field, copied at once: far cheaper for numpy than nested lists
-    fields: tuple[list[float], ...] = ([], [], [], [], [])
-    positions, velocities, accelerations, jerks, durations = fields
+    flat: list[float] = []
+    braking: list[tuple[int, object]] = []  # (row, brake profile) of the dofs with a braking pre-phase
+    row = 0
     for trajectory, dofs in selection:
         section = trajectory.profiles[0]
         for dof in dofs:
             profile = section[dof]
-            p, v, a, j, t = profile.p, profile.v, profile.a, profile.j, profile.t  # 8, 8, 8, 7, 7
+            flat += profile.p
+            flat += profile.v
+            flat += profile.a
+            flat += profile.j
+            flat += profile.t
             brake = profile.brake
-            # the profile's end state, p[7], v[7], a[7], gives way to the two braking slots
             if brake.duration > 0.0:
-                bp, bv, ba, bj, bt = brake.p, brake.v, brake.a, brake.j, brake.t
-                i = 1 if bt[1] > 0.0 else 0
-                p[7:] = bp[0], bp[i]
-                v[7:] = bv[0], bv[i]
-                a[7:] = ba[0], ba[i]
-                j += bj[0], bj[i]
-                t += bt[0], bt[i]
-            else:
-                p[7:] = p[0], p[0]
-                v[7:] = v[0], v[0]
-                a[7:] = a[0], a[0]
-                j += j[0], j[0]
-                t += t[0], t[0]
-            positions += p
-            velocities += v
-            accelerations += a
-            jerks += j
-            durations += t
-    flat = np.fromiter(itertools.chain(*fields), np.float64, 5 * len(positions))
-    return flat.reshape(5, -1, PHASES).transpose(1, 0, 2)
+                braking.append((row, brake))
+            row += 1
+    fields = np.frombuffer(struct.pack(f"{len(flat)}d", *flat))
+    slots = _slots(row)
+    phases = fields[slots].transpose(1, 0, 2)
+    for row, brake in braking:
+        t = brake.t
+        i = 1 if t[1] > 0.0 else 0
+        phases[row, :, 7] = brake.p[0], brake.v[0], brake.a[0], brake.j[0], t[0]
+        phases[row, :, 8] = brake.p[i], brake.v[i], brake.a[i], brake.j[i], t[i]
+    return phases
+
+
+@functools.lru_cache(maxsize=64)
+def _slots(m: int) -> np.ndarray:
+    """Index (5, m, PHASES) into the fields of m profiles laid end to end (`_PROFILE_FLOATS`
+    each) of each slot of `profile_phases`, field by field."""
+    return _SLOTS[:, None, :] + _PROFILE_FLOATS * np.arange(m)[None, :, None]
 
 
 def phase_position_range(phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

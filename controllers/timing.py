@@ -17,6 +17,7 @@ trajectory is checked with the exact range of its jerk profiles (`controllers.ex
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,43 +102,43 @@ class CyclePlan:
 
 class _Samples:
     """What `piece_range_bound` needs of trajectories, gathered one trajectory after another in
-    its layout: q and v at SEGMENTS + 1 equally spaced times from each one's start to its end,
-    its initial acceleration and the time between samples, one column per degree of freedom.
+    its layout: the positions at SEGMENTS + 1 equally spaced times from each one's start to its
+    end, its initial acceleration and h^2 / 8 for the time h between samples, one column per
+    degree of freedom.
 
     Attributes:
         count: the trajectories added.
     """
 
-    __slots__ = ("count", "_rows", "_a0", "_steps", "_n")
+    __slots__ = ("count", "_rows", "_a0", "_spreads", "_n")
 
     def __init__(self, n: int):
         self.count = 0
-        self._rows: list[list[float]] = [[] for _ in range(2 * SEGMENTS + 2)]  # q at each time, then v
+        self._rows: list[list[float]] = [[] for _ in range(SEGMENTS + 1)]  # q at each time
         self._a0: list[float] = []
-        self._steps: list[float] = []
+        self._spreads: list[float] = []
         self._n = n
 
     def add(self, start: list[list[float]], trajectory: Trajectory) -> None:
         """Sample `trajectory`, which starts at `start` [q, v, a] (lists of n)."""
         duration, rows = trajectory.duration, self._rows
         rows[0] += start[0]
-        rows[SEGMENTS + 1] += start[1]
         for i in range(1, SEGMENTS + 1):
-            q, v, _ = trajectory.at_time(duration * (i / SEGMENTS))
-            rows[i] += q
-            rows[SEGMENTS + 1 + i] += v
+            rows[i] += trajectory.at_time(duration * (i / SEGMENTS))[0]
         self._a0 += start[2]
-        self._steps += [duration * (1.0 / SEGMENTS)] * self._n
+        step = duration * (1.0 / SEGMENTS)
+        self._spreads += [step * step * 0.125] * self._n
         self.count += 1
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """states (2 SEGMENTS + 2, m), a0 (m,), step (m,) (s), m = count n, from one copy."""
+        """positions (SEGMENTS + 1, m), a0 (m,), spread (m,) (s^2), m = count n, from one copy
+        (read-only)."""
         flat: list[float] = []
         for row in self._rows:
             flat += row
         flat += self._a0
-        flat += self._steps
-        data = np.fromiter(flat, np.float64, len(flat))
+        flat += self._spreads
+        data = np.frombuffer(struct.pack(f"{len(flat)}d", *flat))
         m = self.count * self._n
         rows = len(self._rows)
         return data[: rows * m].reshape(rows, m), data[rows * m : (rows + 1) * m], data[(rows + 1) * m :]
@@ -173,7 +174,7 @@ class JointTiming:
         self._state_low = np.stack([self._q_low, -rate_bounds[0], -rate_bounds[1], self._q_low])
         self._state_high = np.stack([self._q_high, rate_bounds[0], rate_bounds[1], self._q_high])
         self._zeros = [0.0] * self.n
-        self._tiles: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # see _tiled
+        self._tiles: dict[int, tuple[np.ndarray, ...]] = {}  # see _tiled
         # position limits widened by each slack that _first_outside is asked for, lists of n
         self._slack_limits = {
             s: ((self._q_min - s).tolist(), (self._q_max + s).tolist()) for s in (PREFERRED_SLACK, POSITION_SLACK)
@@ -437,7 +438,7 @@ class JointTiming:
         """The exact position ranges of the degrees of freedom that could reach a limit within
         the first `samples.count` trajectories.
 
-        `piece_range_bound` decides which could, from each trajectory's states at SEGMENTS + 1
+        `piece_range_bound` decides which could, from each trajectory's positions at SEGMENTS + 1
         equally spaced times (`samples`); only those get the exact range of their jerk profiles,
         all in one computation (every degree of freedom of every trajectory when
         `exact_everywhere`).
@@ -449,33 +450,36 @@ class JointTiming:
         """
         count, n = samples.count, self.n
         if self._exact_everywhere:
-            near = np.ones((count, n), dtype=bool)
+            columns = range(count * n)
         else:
-            states, a0, step = samples.arrays()
-            a_max, limits = self._tiled(count)
-            inside = piece_range_bound(states, step, acceleration_bound(a0, a_max)) <= limits
-            if inside.all():
+            positions, a0, spread = samples.arrays()
+            a_max, q_min, q_max = self._tiled(count)
+            low, high = piece_range_bound(positions, spread, acceleration_bound(a0, a_max))
+            inside = (low >= q_min) & (high <= q_max)
+            if np.logical_and.reduce(inside):
                 return _NONE_CHECKED
-            near = ~np.logical_and.reduce(inside, axis=(0, 1)).reshape(count, n)
-        cycles, dofs = (indices.tolist() for indices in np.nonzero(near))
+            columns = np.flatnonzero(~inside).tolist()
+        cycles, dofs = [], []
         selection: list[tuple[Trajectory, list[int]]] = []
         previous = -1
-        for cycle, dof in zip(cycles, dofs):
+        for column in columns:
+            cycle, dof = divmod(column, n)
             if cycle != previous:
                 group: list[int] = []
                 selection.append((trajectories[cycle], group))
                 previous = cycle
             group.append(dof)
+            cycles.append(cycle)
+            dofs.append(dof)
         low, high = phase_position_range(profile_phases(selection))
         return cycles, dofs, low.tolist(), high.tolist()
 
-    def _tiled(self, count: int) -> tuple[np.ndarray, np.ndarray]:
-        """a_max (count n,) and the limits [q_max; -q_min] (2, 1, count n) that `count`
-        trajectories' bounds (`piece_range_bound`, columns trajectory by trajectory) meet."""
+    def _tiled(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """a_max, q_min and q_max (count n,) each, in the column layout of `count` trajectories
+        (`piece_range_bound`, columns trajectory by trajectory)."""
         tiles = self._tiles.get(count)
         if tiles is None:
-            limits = np.stack([np.tile(self._q_max, count), -np.tile(self._q_min, count)])[:, None, :]
-            tiles = self._tiles[count] = (np.tile(self._a_max, count), limits)
+            tiles = self._tiles[count] = tuple(np.tile(x, count) for x in (self._a_max, self._q_min, self._q_max))
         return tiles
 
     def _first_outside(

@@ -64,10 +64,10 @@ def _dense(trajectory: Trajectory) -> np.ndarray:
 
 
 def _bound(trajectory: Trajectory, a0: np.ndarray, a_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """position_range_bound from SEGMENTS + 1 states, as JointTiming asks it."""
+    """position_range_bound from SEGMENTS + 1 positions, as JointTiming asks it."""
     duration = trajectory.duration
-    states = [trajectory.at_time(duration * (i / SEGMENTS))[:2] for i in range(SEGMENTS + 1)]
-    samples = np.array(states)[None]  # (1, SEGMENTS + 1, 2, n)
+    positions = [trajectory.at_time(duration * (i / SEGMENTS))[0] for i in range(SEGMENTS + 1)]
+    samples = np.array(positions)[None]  # (1, SEGMENTS + 1, n)
     step = np.array([duration]) * (1.0 / SEGMENTS)
     low, high = position_range_bound(samples, step, acceleration_bound(a0[None], a_max))
     return low[0], high[0]
@@ -162,11 +162,24 @@ def test_vectorized_range_equals_the_phase_by_phase_one(robot, seed, gap, speed,
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
-def test_a_broken_premise_is_left_to_the_exact_check(sign):
-    """Velocities that change faster than the acceleration bound allows get no bound."""
-    samples = np.array([[[[0.0], [0.0]], [[0.0], [sign * 2.0]]]])  # v jumps by 2 in 0.1 s at |a| <= 10
-    low, high = position_range_bound(samples, np.array([0.1]), np.array([[10.0]]))
-    assert low[0, 0] == -np.inf and high[0, 0] == np.inf
+def test_the_bound_is_reached_by_a_motion_within_the_acceleration_bound(sign):
+    """p(t) = sign (v0 t - A t^2 / 2) with v0 = A h / 2 is back at its start after each piece of
+    duration h and peaks at A h^2 / 8 halfway: the bound of each piece, so no smaller one holds
+    from these samples. Three pieces, each degree of freedom with its own bound and step."""
+    accel, step = np.array([[10.0, 2.0]]), np.array([0.1])
+    samples = np.zeros((1, 4, 2))  # (1, S + 1, n): every sample at 0
+    low, high = position_range_bound(sign * samples, step, accel)
+    peak = accel[0] * step[0] ** 2 / 8
+    t = np.linspace(0.0, step[0], 1001)[:, None]
+    motion = sign * (accel[0] * step[0] / 2 * t - accel[0] * t**2 / 2)
+    np.testing.assert_allclose(motion.max(axis=0) if sign > 0 else -motion.min(axis=0), peak, rtol=1e-12)
+    np.testing.assert_allclose(high[0], peak, rtol=1e-12)
+    np.testing.assert_allclose(low[0], -peak, rtol=1e-12)
+    # a sample above the others raises the bound by its own height only
+    samples[0, 2, 1] = 0.5
+    low, high = position_range_bound(samples, step, accel)
+    np.testing.assert_allclose(high[0], peak + [0.0, 0.5], rtol=1e-12)
+    np.testing.assert_allclose(low[0], -peak, rtol=1e-12)
 
 
 def test_unavoidable_range_closed_forms(panda):

@@ -247,20 +247,20 @@ def test_the_rollout_layout_bounds_what_the_per_trajectory_one_does(robot, seed)
         command = target
         samples.add(start, trajectory)
         duration = trajectory.duration
-        states = [start[:2]] + [trajectory.at_time(duration * i / SEGMENTS)[:2] for i in range(1, SEGMENTS + 1)]
+        positions = [start[0]] + [trajectory.at_time(duration * i / SEGMENTS)[0] for i in range(1, SEGMENTS + 1)]
         accel = acceleration_bound(np.array(start[2])[None], spec.acceleration_max)
-        low, high = position_range_bound(np.array(states)[None], np.array([duration / SEGMENTS]), accel)
+        low, high = position_range_bound(np.array(positions)[None], np.array([duration / SEGMENTS]), accel)
         per_trajectory.append((low[0], high[0]))
         trajectories.append(trajectory)
         start = [list(x) for x in trajectory.at_time(timing._cycle_end)]
-    states, a0, step = samples.arrays()
-    top = piece_range_bound(states, step, acceleration_bound(a0, np.tile(spec.acceleration_max, len(targets))))
-    top = top.max(axis=1).reshape(2, len(targets), spec.n)
-    for i, (trajectory, (low, high)) in enumerate(zip(trajectories, per_trajectory)):
-        np.testing.assert_allclose(top[0, i], high, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(-top[1, i], low, rtol=0, atol=1e-12)
+    positions, a0, spread = samples.arrays()
+    low, high = piece_range_bound(positions, spread, acceleration_bound(a0, np.tile(spec.acceleration_max, len(targets))))
+    low, high = low.reshape(len(targets), spec.n), high.reshape(len(targets), spec.n)
+    for i, (trajectory, (low_i, high_i)) in enumerate(zip(trajectories, per_trajectory)):
+        np.testing.assert_allclose(high[i], high_i, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(low[i], low_i, rtol=0, atol=1e-12)
         dense = np.array([trajectory.at_time(t)[0] for t in np.linspace(0.0, trajectory.duration, 400)])
-        assert np.all(dense <= top[0, i] + 1e-12) and np.all(dense >= -top[1, i] - 1e-12)
+        assert np.all(dense <= high[i] + 1e-12) and np.all(dense >= low[i] - 1e-12)
 
 
 class _FirstAttemptFails:
