@@ -38,8 +38,7 @@ passes the exact check.
 
 from __future__ import annotations
 
-import functools
-import struct
+import math
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -48,16 +47,6 @@ from ruckig import Trajectory
 _EPS = 1e-12
 #: Relative slack on the acceleration bound: Ruckig's tolerances (1e-10 absolute at most).
 A_SLACK = 1e-6
-#: The signs of the root in the two zeros (-a0 +- root) / jerk of a phase's velocity.
-_ROOT_SIGNS = np.array([1.0, -1.0])[:, None, None]
-#: Phases per degree of freedom in `profile_phases`: seven profile phases, two braking pre-phases.
-PHASES = 9
-#: Where a profile's fields p (8), v (8), a (8), j (7), t (7) start when laid end to end.
-_FIELD_STARTS = (0, 8, 16, 24, 31)
-_PROFILE_FLOATS = 38
-#: Index (5, PHASES) into those fields of each slot of `profile_phases`: the seven phases, then
-#: the first phase again in both braking slots.
-_SLOTS = np.array([[start + (k if k < 7 else 0) for k in range(PHASES)] for start in _FIELD_STARTS])
 
 
 def acceleration_bound(a0: np.ndarray, a_max: np.ndarray) -> np.ndarray:
@@ -145,79 +134,80 @@ def piece_range_bound(
     return np.minimum.reduce(positions, axis=0) - excursion, np.maximum.reduce(positions, axis=0) + excursion
 
 
-def profile_phases(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> np.ndarray:
-    """Every phase of the selected degrees of freedom of the selected trajectories, pairs
-    (trajectory, its dofs): array (m, 5, PHASES) of (p0, v0, a0, jerk, duration) per phase, one
-    row per degree of freedom in the order given: the seven profile phases, then the two braking
-    pre-phases.
+def position_ranges(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> tuple[list[float], list[float]]:
+    """Exact lowest and highest position of the selected degrees of freedom of the selected
+    trajectories, pairs (trajectory, its dofs), over their whole jerk profiles (the braking
+    pre-phase included): two lists, one entry per degree of freedom in the order given.
 
-    The seven profile phases always count (a zero-length one is its start point); a braking
-    pre-phase counts only when it lasts (an unused one holds no state): in its slot stands a copy
-    of the first profile phase, which adds no new point to the range.
-
-    Each profile's fields are read once, as Ruckig returns them (p, v, a with the end state,
-    j and t), copied into numpy at once, and spread into their slots by one gather.
+    The candidates of each phase are its ends and the zeros of its velocity strictly inside it
+    (the two roots (-a0 +- root) / jerk, or -v0 / a0 without jerk), each evaluated as
+    p0 + t (v0 + t (a0 / 2 + t jerk / 6)). Plain Python, one phase after another: a few degrees of
+    freedom at a time are what the range check asks for, and that costs less than the fixed cost
+    of an array computation. A profile with a value that is not finite gets the range (NaN, NaN),
+    which no limit check passes.
     """
-    flat: list[float] = []
-    braking: list[tuple[int, object]] = []  # (row, brake profile) of the dofs with a braking pre-phase
-    row = 0
+    lows: list[float] = []
+    highs: list[float] = []
     for trajectory, dofs in selection:
         section = trajectory.profiles[0]
         for dof in dofs:
             profile = section[dof]
-            flat += profile.p
-            flat += profile.v
-            flat += profile.a
-            flat += profile.j
-            flat += profile.t
+            p, v, a, j, t = profile.p, profile.v, profile.a, profile.j, profile.t
+            low = high = p[0]
+            low, high = _widen(low, high, p, v, a, j, t, 7)
+            check = sum(p) + sum(v) + sum(a) + sum(j) + sum(t)
             brake = profile.brake
             if brake.duration > 0.0:
-                braking.append((row, brake))
-            row += 1
-    fields = np.frombuffer(struct.pack(f"{len(flat)}d", *flat))
-    slots = _slots(row)
-    phases = fields[slots].transpose(1, 0, 2)
-    for row, brake in braking:
-        t = brake.t
-        i = 1 if t[1] > 0.0 else 0
-        phases[row, :, 7] = brake.p[0], brake.v[0], brake.a[0], brake.j[0], t[0]
-        phases[row, :, 8] = brake.p[i], brake.v[i], brake.a[i], brake.j[i], t[i]
-    return phases
+                p, v, a, j, t = brake.p, brake.v, brake.a, brake.j, brake.t
+                low, high = _widen(low, high, p, v, a, j, t, 2 if t[1] > 0.0 else 1)
+                check += sum(p) + sum(v) + sum(a) + sum(j) + sum(t)
+            if check - check != 0.0:  # a NaN or an infinity somewhere
+                low = high = math.nan
+            lows.append(low)
+            highs.append(high)
+    return lows, highs
 
 
-@functools.lru_cache(maxsize=64)
-def _slots(m: int) -> np.ndarray:
-    """Index (5, m, PHASES) into the fields of m profiles laid end to end (`_PROFILE_FLOATS`
-    each) of each slot of `profile_phases`, field by field."""
-    return _SLOTS[:, None, :] + _PROFILE_FLOATS * np.arange(m)[None, :, None]
-
-
-def phase_position_range(phases: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact lowest and highest position over phases (m, 5, PHASES) from `profile_phases`,
-    shapes (m,) each: every phase's ends and the zeros of its velocity inside it."""
-    p0, v0, a0, jerk, duration = phases.transpose(1, 0, 2)
-    # a candidate that does not exist is NaN (no jerk, no real root, no acceleration)
-    has_jerk = np.abs(jerk) > _EPS
-    discriminant = a0 * a0 - 2.0 * jerk * v0
-    root = np.sqrt(np.where(has_jerk & (discriminant >= 0.0), discriminant, np.nan))
-    minus_a0 = np.negative(a0)
-    linear = np.where(has_jerk | (np.abs(a0) <= _EPS), np.nan, minus_a0)
-    # candidate times (5, m, PHASES): where v = 0 (the two roots (-a0 +- root) / jerk, or
-    # -v0 / a0 without jerk), both ends
-    t = np.empty((5,) + p0.shape)
-    np.divide(minus_a0 + root * _ROOT_SIGNS, jerk, out=t[:2])
-    np.divide(v0, linear, out=t[2])
-    t[3] = duration
-    t[4] = 0.0
-    # a candidate outside the phase becomes its nearer end, one that does not exist its start:
-    # both ends are candidates themselves, at exactly these times
-    np.fmax(t, 0.0, out=t)
-    np.minimum(t, duration, out=t)
-    value = p0 + t * (v0 + t * (a0 / 2.0 + t * jerk / 6.0))
-    # one row of candidates per degree of freedom: reductions along contiguous rows are cheaper
-    candidates, m, phase_count = value.shape
-    value = value.transpose(1, 0, 2).reshape(m, candidates * phase_count)
-    return np.minimum.reduce(value, axis=1), np.maximum.reduce(value, axis=1)
+def _widen(
+    low: float, high: float, p: list[float], v: list[float], a: list[float], j: list[float], t: list[float], count: int
+) -> tuple[float, float]:
+    """The range [low, high] widened by the first `count` phases of (p0, v0, a0, jerk, duration)
+    lists p, v, a, j, t (durations >= 0, as Ruckig's)."""
+    for i in range(count):
+        p0, duration = p[i], t[i]
+        if p0 < low:
+            low = p0
+        elif p0 > high:
+            high = p0
+        if duration == 0.0:  # its start point only
+            continue
+        v0, a0, jerk = v[i], a[i], j[i]
+        half = a0 / 2.0
+        x = p0 + duration * (v0 + duration * (half + duration * jerk / 6.0))
+        if x < low:
+            low = x
+        elif x > high:
+            high = x
+        if jerk > _EPS or jerk < -_EPS:
+            discriminant = a0 * a0 - 2.0 * jerk * v0
+            if discriminant >= 0.0:
+                root = math.sqrt(discriminant)
+                for zero in ((-a0 + root) / jerk, (-a0 - root) / jerk):
+                    if 0.0 < zero < duration:
+                        x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
+                        if x < low:
+                            low = x
+                        elif x > high:
+                            high = x
+        elif a0 > _EPS or a0 < -_EPS:
+            zero = v0 / -a0
+            if 0.0 < zero < duration:
+                x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
+                if x < low:
+                    low = x
+                elif x > high:
+                    high = x
+    return low, high
 
 
 def trajectory_position_range(
@@ -227,4 +217,5 @@ def trajectory_position_range(
     whole Ruckig trajectory, shapes (len(dofs),) each, from its jerk profiles (the braking
     pre-phase included; phases of zero duration contribute their start point only)."""
     dofs = range(trajectory.degrees_of_freedom) if dofs is None else dofs
-    return phase_position_range(profile_phases([(trajectory, dofs)]))
+    low, high = position_ranges([(trajectory, dofs)])
+    return np.array(low, dtype=np.float64), np.array(high, dtype=np.float64)

@@ -24,13 +24,7 @@ import numpy as np
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, RuckigError, Synchronization, Trajectory
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError, real_array
-from controllers.extrema import (
-    acceleration_bound,
-    phase_position_range,
-    piece_range_bound,
-    profile_phases,
-    unavoidable_range,
-)
+from controllers.extrema import acceleration_bound, piece_range_bound, position_ranges, unavoidable_range
 from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
@@ -471,8 +465,8 @@ class JointTiming:
             group.append(dof)
             cycles.append(cycle)
             dofs.append(dof)
-        low, high = phase_position_range(profile_phases(selection))
-        return cycles, dofs, low.tolist(), high.tolist()
+        low, high = position_ranges(selection)
+        return cycles, dofs, low, high
 
     def _tiled(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """a_max, q_min and q_max (count n,) each, in the column layout of `count` trajectories

@@ -19,9 +19,8 @@ from ruckig import InputParameter, Ruckig, Synchronization, Trajectory
 from controllers.extrema import (
     A_SLACK,
     acceleration_bound,
-    phase_position_range,
     position_range_bound,
-    profile_phases,
+    position_ranges,
     trajectory_position_range,
     unavoidable_range,
 )
@@ -106,6 +105,16 @@ def test_range_and_bound_against_dense_samples(robot, seed, gap, speed, accel, t
     assert not np.any(below[:, bound_low >= spec.position_min])
 
 
+def _phases(profile) -> list[tuple[float, float, float, float, float]]:
+    """(p0, v0, a0, jerk, duration) of every phase of a Ruckig profile: its seven phases, then
+    the braking pre-phases that last."""
+    phases = list(zip(profile.p[:7], profile.v[:7], profile.a[:7], profile.j, profile.t))
+    brake = profile.brake
+    if brake.duration > 0.0:
+        phases += [x for x in zip(brake.p, brake.v, brake.a, brake.j, brake.t) if x[4] > 0.0]
+    return phases
+
+
 @settings(max_examples=100, deadline=None)
 @given(**near_limit_states)
 def test_profiles_keep_the_acceleration_bound(robot, seed, gap, speed, accel, target_gap, upper, attempt, extreme):
@@ -115,18 +124,19 @@ def test_profiles_keep_the_acceleration_bound(robot, seed, gap, speed, accel, ta
     trajectory, (_, _, a0) = _raw_trajectory(
         spec, np.random.default_rng(seed), gap, speed, accel, target_gap, upper, attempt, extreme
     )
-    phases = profile_phases([(trajectory, range(spec.n))])  # (n, 5, PHASES)
-    start, jerk, duration = phases[:, 2], phases[:, 3], phases[:, 4]
-    bound = acceleration_bound(a0, spec.acceleration_max)[:, None]
-    assert np.all(np.abs(start) <= bound) and np.all(np.abs(start + jerk * duration) <= bound)
+    bound = acceleration_bound(a0, spec.acceleration_max)
+    for dof, profile in enumerate(trajectory.profiles[0]):
+        for _, _, start, jerk, duration in _phases(profile):
+            assert abs(start) <= bound[dof] and abs(start + jerk * duration) <= bound[dof]
 
 
-def _reference_range(phases: np.ndarray) -> tuple[list[float], list[float]]:
-    """The candidates of `phase_position_range`, one phase at a time in plain Python."""
+def _reference_range(trajectory: Trajectory, dofs) -> tuple[list[float], list[float]]:
+    """The exact range another way: every candidate time of every phase gathered first (both
+    ends, the zeros of the velocity), those inside the phase evaluated, then min and max."""
     lows, highs = [], []
-    for row in phases:
+    for dof in dofs:
         values = []
-        for p0, v0, a0, jerk, duration in zip(*row):
+        for p0, v0, a0, jerk, duration in _phases(trajectory.profiles[0][dof]):
             times = [0.0, duration]
             if abs(jerk) > 1e-12:
                 discriminant = a0 * a0 - 2.0 * jerk * v0
@@ -143,7 +153,7 @@ def _reference_range(phases: np.ndarray) -> tuple[list[float], list[float]]:
 
 @settings(max_examples=60, deadline=None)
 @given(**near_limit_states)
-def test_vectorized_range_equals_the_phase_by_phase_one(robot, seed, gap, speed, accel, target_gap, upper, attempt, extreme):
+def test_ranges_equal_the_reference_in_any_selection(robot, seed, gap, speed, accel, target_gap, upper, attempt, extreme):
     """Bit for bit, over several trajectories and degrees of freedom at once, in any selection."""
     spec = robot.spec
     rng = np.random.default_rng(seed)
@@ -151,14 +161,32 @@ def test_vectorized_range_equals_the_phase_by_phase_one(robot, seed, gap, speed,
         _raw_trajectory(spec, rng, gap, speed, accel, target_gap, upper, attempt, extreme)[0] for _ in range(2)
     ]
     selection = [(trajectories[0], [spec.n - 1, 0]), (trajectories[1], range(spec.n))]
-    phases = profile_phases(selection)
-    low, high = phase_position_range(phases)
-    reference_low, reference_high = _reference_range(phases)
-    np.testing.assert_array_equal(low, reference_low)
-    np.testing.assert_array_equal(high, reference_high)
+    low, high = position_ranges(selection)
+    reference = [_reference_range(trajectory, dofs) for trajectory, dofs in selection]
+    np.testing.assert_array_equal(low, reference[0][0] + reference[1][0])
+    np.testing.assert_array_equal(high, reference[0][1] + reference[1][1])
     single_low, single_high = trajectory_position_range(trajectories[1])
     np.testing.assert_array_equal(low[2:], single_low)
     np.testing.assert_array_equal(high[2:], single_high)
+
+
+class _Profile:
+    """A stand-in for a Ruckig profile: moving at 1 from 0 for 1 s, without braking pre-phase."""
+
+    def __init__(self, velocity: float):
+        self.p, self.v, self.a = [0.0] * 8, [velocity] + [0.0] * 7, [0.0] * 8
+        self.j, self.t = [0.0] * 7, [1.0] + [0.0] * 6
+        self.brake = type("Brake", (), {"duration": 0.0})()
+
+
+@pytest.mark.parametrize("velocity", [math.nan, math.inf])
+def test_a_profile_that_is_not_finite_has_no_range(velocity):
+    """A value that is not finite anywhere in a profile gives (NaN, NaN), which no limit check
+    passes; the same profile with a finite velocity gives its range."""
+    trajectory = type("Trajectory", (), {"profiles": [[_Profile(1.0), _Profile(velocity)]]})()
+    low, high = position_ranges([(trajectory, [0, 1])])
+    assert (low[0], high[0]) == (0.0, 1.0)
+    assert math.isnan(low[1]) and math.isnan(high[1])
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
