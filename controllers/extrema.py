@@ -38,6 +38,7 @@ passes the exact check.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Iterable, Sequence
 
@@ -143,8 +144,9 @@ def position_ranges(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> tu
     (the two roots (-a0 +- root) / jerk, or -v0 / a0 without jerk), each evaluated as
     p0 + t (v0 + t (a0 / 2 + t jerk / 6)). Plain Python, one phase after another: a few degrees of
     freedom at a time are what the range check asks for, and that costs less than the fixed cost
-    of an array computation. A profile with a value that is not finite gets the range (NaN, NaN),
-    which no limit check passes.
+    of an array computation. A degree of freedom whose motion holds a NaN (at the start or end of
+    a phase that lasts, or where a zero-length one stands) gets the range (NaN, NaN), which no
+    limit check passes; an infinity makes its range infinite.
     """
     lows: list[float] = []
     highs: list[float] = []
@@ -152,16 +154,15 @@ def position_ranges(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> tu
         section = trajectory.profiles[0]
         for dof in dofs:
             profile = section[dof]
-            p, v, a, j, t = profile.p, profile.v, profile.a, profile.j, profile.t
-            low = high = p[0]
-            low, high = _widen(low, high, p, v, a, j, t, 7)
-            check = sum(p) + sum(v) + sum(a) + sum(j) + sum(t)
+            p = profile.p
+            low, high, check = _widen(p[0], p[0], 0.0, zip(p, profile.v, profile.a, profile.j, profile.t))
             brake = profile.brake
-            if brake.duration > 0.0:
-                p, v, a, j, t = brake.p, brake.v, brake.a, brake.j, brake.t
-                low, high = _widen(low, high, p, v, a, j, t, 2 if t[1] > 0.0 else 1)
-                check += sum(p) + sum(v) + sum(a) + sum(j) + sum(t)
-            if check - check != 0.0:  # a NaN or an infinity somewhere
+            if brake.duration > 0.0:  # its second phase holds a state only when it lasts
+                phases = zip(brake.p, brake.v, brake.a, brake.j, brake.t)
+                if brake.t[1] <= 0.0:
+                    phases = itertools.islice(phases, 1)
+                low, high, check = _widen(low, high, check, phases)
+            if check != check:
                 low = high = math.nan
             lows.append(low)
             highs.append(high)
@@ -169,21 +170,22 @@ def position_ranges(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> tu
 
 
 def _widen(
-    low: float, high: float, p: list[float], v: list[float], a: list[float], j: list[float], t: list[float], count: int
-) -> tuple[float, float]:
-    """The range [low, high] widened by the first `count` phases of (p0, v0, a0, jerk, duration)
-    lists p, v, a, j, t (durations >= 0, as Ruckig's)."""
-    for i in range(count):
-        p0, duration = p[i], t[i]
+    low: float, high: float, check: float, phases: Iterable[tuple[float, float, float, float, float]]
+) -> tuple[float, float, float]:
+    """The range [low, high] widened by `phases` (p0, v0, a0, jerk, duration), durations >= 0 as
+    Ruckig's, and `check` plus the end position of every phase that lasts and the start of every
+    one that does not (NaN if one of them is)."""
+    for p0, v0, a0, jerk, duration in phases:
         if p0 < low:
             low = p0
         elif p0 > high:
             high = p0
         if duration == 0.0:  # its start point only
+            check += p0
             continue
-        v0, a0, jerk = v[i], a[i], j[i]
         half = a0 / 2.0
         x = p0 + duration * (v0 + duration * (half + duration * jerk / 6.0))
+        check += x
         if x < low:
             low = x
         elif x > high:
@@ -192,13 +194,20 @@ def _widen(
             discriminant = a0 * a0 - 2.0 * jerk * v0
             if discriminant >= 0.0:
                 root = math.sqrt(discriminant)
-                for zero in ((-a0 + root) / jerk, (-a0 - root) / jerk):
-                    if 0.0 < zero < duration:
-                        x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
-                        if x < low:
-                            low = x
-                        elif x > high:
-                            high = x
+                zero = (-a0 + root) / jerk
+                if 0.0 < zero < duration:
+                    x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
+                    if x < low:
+                        low = x
+                    elif x > high:
+                        high = x
+                zero = (-a0 - root) / jerk
+                if 0.0 < zero < duration:
+                    x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
+                    if x < low:
+                        low = x
+                    elif x > high:
+                        high = x
         elif a0 > _EPS or a0 < -_EPS:
             zero = v0 / -a0
             if 0.0 < zero < duration:
@@ -207,7 +216,7 @@ def _widen(
                     low = x
                 elif x > high:
                     high = x
-    return low, high
+    return low, high, check
 
 
 def trajectory_position_range(

@@ -171,22 +171,26 @@ def test_ranges_equal_the_reference_in_any_selection(robot, seed, gap, speed, ac
 
 
 class _Profile:
-    """A stand-in for a Ruckig profile: moving at 1 from 0 for 1 s, without braking pre-phase."""
+    """A stand-in for a Ruckig profile without braking pre-phase: from `start`, moving at
+    `velocity` for 1 s, then six phases of zero length."""
 
-    def __init__(self, velocity: float):
-        self.p, self.v, self.a = [0.0] * 8, [velocity] + [0.0] * 7, [0.0] * 8
+    def __init__(self, velocity: float, start: float = 0.0):
+        self.p, self.v, self.a = [start] + [start + velocity] * 7, [velocity] * 8, [0.0] * 8
         self.j, self.t = [0.0] * 7, [1.0] + [0.0] * 6
         self.brake = type("Brake", (), {"duration": 0.0})()
 
 
-@pytest.mark.parametrize("velocity", [math.nan, math.inf])
-def test_a_profile_that_is_not_finite_has_no_range(velocity):
-    """A value that is not finite anywhere in a profile gives (NaN, NaN), which no limit check
-    passes; the same profile with a finite velocity gives its range."""
-    trajectory = type("Trajectory", (), {"profiles": [[_Profile(1.0), _Profile(velocity)]]})()
-    low, high = position_ranges([(trajectory, [0, 1])])
+def test_a_motion_that_is_not_finite_passes_no_limit_check():
+    """A NaN in a phase that lasts, or at the start of one that does not, gives (NaN, NaN); an
+    infinite velocity an infinite range; the finite profile its range."""
+    zero_length_nan = _Profile(1.0)
+    zero_length_nan.p[3] = math.nan
+    profiles = [_Profile(1.0), _Profile(math.nan), _Profile(1.0, start=math.nan), zero_length_nan, _Profile(math.inf)]
+    trajectory = type("Trajectory", (), {"profiles": [profiles]})()
+    low, high = position_ranges([(trajectory, range(len(profiles)))])
     assert (low[0], high[0]) == (0.0, 1.0)
-    assert math.isnan(low[1]) and math.isnan(high[1])
+    assert all(math.isnan(low[i]) and math.isnan(high[i]) for i in (1, 2, 3))
+    assert high[4] == math.inf
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
