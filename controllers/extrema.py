@@ -5,9 +5,14 @@ Ruckig's free edition's own `Trajectory.position_extrema` misses extrema of some
 (pantor/ruckig#215, fixed only in the Pro edition): it reported 1.7569 rad for a Panda trajectory
 that reaches 1.8815 rad, past the 1.7628 rad limit (its `Profile::get_position_extrema` looks for
 zeros of the velocity only in phases with jerk, not in those of constant acceleration). Do not
-trust it. The exact range here comes from the trajectory's piecewise-constant-jerk profiles
-themselves: within each phase, p(t) = p0 + v0 t + a0 t^2 / 2 + j t^3 / 6, whose extrema are at the
-phase's ends or where v(t) = v0 + a0 t + j t^2 / 2 = 0.
+trust it. Nor does `Trajectory.get_first_time_at_position` tell exactly whether a level is
+reached: its cubic root finder (`roots::solve_cubic`, with absolute DBL_EPSILON thresholds on
+quantities that are themselves that small for phases of milliseconds) misses real crossings (a
+level 9.1e-3 rad below an ALOHA joint's start, which its trajectory passes by 1.0e-3 rad, was
+reported as never reached) and reports crossings that do not happen (near the end of a profile
+that comes to rest on its target). The exact range here comes from the trajectory's
+piecewise-constant-jerk profiles themselves: within each phase, p(t) = p0 + v0 t + a0 t^2 / 2 +
+j t^3 / 6, whose extrema are at the phase's ends or where v(t) = v0 + a0 t + j t^2 / 2 = 0.
 
 Copying the profiles out of Ruckig costs more than that arithmetic, so a caller first bounds the
 range with `position_range_bound` (`piece_range_bound` in the layout of the rollout's hot path),
@@ -162,7 +167,7 @@ def position_ranges(selection: Iterable[tuple[Trajectory, Iterable[int]]]) -> tu
                 if brake.t[1] <= 0.0:
                     phases = itertools.islice(phases, 1)
                 low, high, check = _widen(low, high, check, phases)
-            if check != check:
+            if math.isnan(check):
                 low = high = math.nan
             lows.append(low)
             highs.append(high)
