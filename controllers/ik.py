@@ -4,7 +4,8 @@ The chunk's layout and rotation encoding are `controllers.task_space`'s; the col
 `controllers.collision_limit.ActiveCollisionLimit`'s.
 
 `ChunkIK.solve` maps a chunk waypoint by waypoint from a seed configuration (the executor passes
-the rolled handoff state q_{r+k}). Each waypoint takes up to `IKConfig.iterations` iterations of
+the rolled handoff state q_{r+k} and the last outgoing command u_{r+k-1}; `ChunkIK.handoff_seed`
+picks one by `IKConfig.seed`). Each waypoint takes up to `IKConfig.iterations` iterations of
 differential IK with mink: a `FrameTask` per end effector, a `PostureTask` toward home (or the
 previous target), Levenberg-Marquardt damping; limits: the waypoint box, that is the position
 limits intersected with the velocity bound |q - q_prev| <= v_max T, and mink's collision
@@ -104,6 +105,15 @@ class IKConfig:
         reach: task mode: a target farther than this from the current end-effector position is
             pulled in along the same line for the QP (the residual is still measured against the
             request), m.
+        seed: the state of the handoff a chunk is mapped from, where the caller gives both
+            (`handoff_seed`, the mapper's `command`): "setpoint", the servo's setpoint q_{r+k};
+            "command", the last outgoing command u_{r+k-1}, which the chunk continues. With
+            "command" the first target keeps within v_max T of the previous command, as every
+            later target does of its predecessor: the stream velocity the servo tracks stays
+            within v_max. The setpoint lags the commands where the servo's acceleration limit
+            binds (a velocity kink in the stream, which time synchronization spreads over every
+            joint), and a box about a lagging setpoint refuses the chunk's continuation of the
+            stream.
     """
 
     solver: str = "daqp"
@@ -125,6 +135,7 @@ class IKConfig:
     detection_distance: float = 0.1
     collision_gain: float = 0.5
     reach: float = 1.0
+    seed: Literal["setpoint", "command"] = "setpoint"
 
     def __post_init__(self):
         if self.solver not in _SOLVER_OPTIONS:
@@ -135,6 +146,8 @@ class IKConfig:
             )
         if self.posture not in ("home", "previous"):
             raise IKConfigError(f"posture must be 'home' or 'previous', got {self.posture!r}")
+        if self.seed not in ("setpoint", "command"):
+            raise IKConfigError(f"seed must be 'setpoint' or 'command', got {self.seed!r}")
         if not (isinstance(self.iterations, int) and self.iterations >= 1):
             raise IKConfigError(f"iterations must be an integer >= 1, got {self.iterations!r}")
         positive = ("position_tolerance", "orientation_tolerance", "joint_tolerance", "converged_position",
@@ -312,6 +325,12 @@ class ChunkIK:
             )
         return seed, distance
 
+    def handoff_seed(self, q: np.ndarray, command: np.ndarray | None) -> np.ndarray:
+        """The seed (n,) a chunk that takes over at a handoff is mapped from: the setpoint
+        q_{r+k} (n,), or with `IKConfig.seed` "command" the last outgoing command u_{r+k-1} (n,)
+        where it is given (None: q). Either is checked as a seed by `solve` and `project`."""
+        return q if self.config.seed == "setpoint" or command is None else command
+
     def collision_distance(self, q: np.ndarray) -> float:
         """Smallest distance over the checked pairs at channel configuration q (n,), m, capped at
         the detection distance (`mj_geomDistance` on this IK's model, table included)."""
@@ -381,8 +400,9 @@ class ChunkIK:
 
     def mapper(
         self, space: Literal["task", "joint"] = "task", *, accept_infeasible: bool = False
-    ) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, bool]]:
-        """The executor's ChunkMapper: (chunk, seed) -> (targets (H, n), valid).
+    ) -> Callable[..., tuple[np.ndarray, bool]]:
+        """The executor's ChunkMapper: (chunk, seed, command=None) -> (targets (H, n), valid),
+        the chunk mapped from `handoff_seed(seed, command)`: seed is q_{r+k}, command u_{r+k-1}.
 
         With `accept_infeasible`, a chunk counts as valid even where the IK could not track a
         waypoint within tolerance: its targets satisfy every safety invariant all the same (they
@@ -392,8 +412,10 @@ class ChunkIK:
             raise IKConfigError(f"space must be 'task' or 'joint', got {space!r}")
         method = self.solve if space == "task" else self.project
 
-        def map_chunk(chunk: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, bool]:
-            result = method(chunk, seed)
+        def map_chunk(
+            chunk: np.ndarray, seed: np.ndarray, command: np.ndarray | None = None
+        ) -> tuple[np.ndarray, bool]:
+            result = method(chunk, self.handoff_seed(seed, command))
             return result.targets, result.valid or accept_infeasible
 
         return map_chunk

@@ -39,7 +39,7 @@ class CheckedJointTargets:
     def __init__(self, robot):
         self.spec = robot.spec
 
-    def __call__(self, chunk, seed):
+    def __call__(self, chunk, seed, command):
         if not np.all(np.isfinite(chunk)):
             raise ValueError("non-finite chunk")
         inside = np.all((chunk >= self.spec.position_min) & (chunk <= self.spec.position_max))

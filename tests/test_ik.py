@@ -2,8 +2,10 @@
 typed errors, and the fallbacks when the QP misbehaves."""
 
 import dataclasses
+import json
 import subprocess
 import sys
+from pathlib import Path
 
 import mink
 import numpy as np
@@ -261,7 +263,7 @@ def test_a_seed_in_collision_is_refused(iks, panda):
 @pytest.mark.parametrize(
     "field, value",
     [("solver", "quadprog"), ("iterations", 0), ("position_tolerance", 0.0), ("damping", np.nan),
-     ("collision_gain", 1.5), ("detection_distance", 0.01), ("posture", "zero")],
+     ("collision_gain", 1.5), ("detection_distance", 0.01), ("posture", "zero"), ("seed", "state")],
 )  # fmt: skip
 def test_config_is_validated(field, value):
     with pytest.raises(IKConfigError, match=field if field != "detection_distance" else "detection"):
@@ -315,8 +317,56 @@ def test_a_robots_own_ik_config_comes_from_its_spec(panda, aloha):
     assert IKConfig.for_robot(panda.spec) == IKConfig()
     config = IKConfig.for_robot(aloha.spec, position_tolerance=0.02)
     assert (config.min_distance, config.collision_margin, config.damping) == (0.0005, 0.0015, 1e-2)
+    assert config.seed == "command" and IKConfig.for_robot(panda.spec).seed == "setpoint"
     assert config.position_tolerance == 0.02 and config.orientation_tolerance == IKConfig().orientation_tolerance
     with pytest.raises(IKConfigError, match=r"names no IKConfig field: \['min_distanse'\]"):
         IKConfig.for_robot(dataclasses.replace(panda.spec, ik={"min_distanse": 0.01}))
     with pytest.raises(IKConfigError, match="min_distance must be finite"):
         IKConfig.for_robot(dataclasses.replace(panda.spec, ik={"min_distance": -1.0}))
+
+
+# ---------------------------------------------------------------------------------- handoff seed
+
+#: An ALOHA handover expert's chunk (H = 16, task space), its handoff setpoint q_{r+k} and last
+#: outgoing command u_{r+k-1}, recorded at the first chunk the IK refused when it mapped from the
+#: setpoint (handover, scene seed 0, k = 4, cycle 512): the servo's setpoint lagged the commands
+#: by 0.063 rad on the left wrist angle, so the chunk's first waypoint, which continues the
+#: commands, lay beyond v_max T of the setpoint.
+CONTINUATION = Path(__file__).parent / "data" / "aloha_handover_continuation.json"
+
+
+def test_a_chunk_that_continues_the_commands_is_mapped_from_the_last_command(aloha):
+    recorded = json.loads(CONTINUATION.read_text())
+    chunk, q, command = (np.array(recorded[k]) for k in ("chunk", "q", "command"))
+    spec = aloha.spec
+    ik = ChunkIK(aloha, IKConfig.for_robot(spec))
+    step = spec.velocity_max * spec.control_period
+    assert np.abs(chunk[0, :3] - task_space_chunk(aloha, command)[0, :3]).max() < 3e-3  # it continues u_{r+k-1}
+
+    from_setpoint = ChunkIK(aloha, IKConfig.for_robot(spec, seed="setpoint")).mapper("task")
+    assert not from_setpoint(chunk, q, command)[1]  # the box about the lagging setpoint refuses it
+
+    targets, valid = ik.mapper("task")(chunk, q, command)
+    assert valid
+    np.testing.assert_array_equal(targets, ik.solve(chunk, command).targets)
+    assert np.all((targets >= spec.position_min) & (targets <= spec.position_max))
+    steps = np.abs(np.diff(np.vstack([command, targets]), axis=0))
+    assert np.all(steps <= step * (1 + 1e-9))
+    assert min(ik.collision_distance(t) for t in targets) >= ik.config.min_distance
+    assert ik.handoff_seed(q, None) is q  # a caller without the command maps from the setpoint
+
+
+def test_the_panda_maps_from_the_setpoint_whatever_the_command(iks, panda):
+    """Panda's IK config keeps seed "setpoint": the mapper ignores the command, bit for bit."""
+    ik = iks["panda"]
+    rng = np.random.default_rng(3)
+    seed = panda.spec.home
+    step = panda.spec.velocity_max * panda.spec.control_period
+    joints = seed + np.cumsum(rng.uniform(-0.5, 0.5, (8, panda.spec.n)) * step, axis=0)
+    chunk = task_space_chunk(panda, np.clip(joints, panda.spec.position_min, panda.spec.position_max))
+    command = seed + 0.5 * step
+    mapper = ik.mapper("task")
+    with_command, without = mapper(chunk, seed, command), mapper(chunk, seed)
+    np.testing.assert_array_equal(with_command[0], without[0])
+    np.testing.assert_array_equal(with_command[0], ik.solve(chunk, seed).targets)
+    assert with_command[1] == without[1]

@@ -6,7 +6,7 @@ mapped to joint targets from the rolled handoff state, takes over at cycle r + k
 
     cycle r:      request; U = the next k queued commands (held last command if fewer)
                   handoff = rollout(h_r, U)                                     eq:roll_step
-                  chunk = source(request); targets = mapper(chunk, q_{r+k})
+                  chunk = source(request); targets = mapper(chunk, q_{r+k}, u_{r+k-1})
     cycles r..r+k-1: the servo executes U
     cycle r + k:  the targets replace the queue; record (u_{r+k-2}, u_{r+k-1}, a_0), J_jump, J_trend
 
@@ -75,10 +75,12 @@ class ChunkSource(Protocol):
 
 
 class ChunkMapper(Protocol):
-    """Maps a chunk to joint targets from a seed configuration; the safety layer."""
+    """Maps a chunk to joint targets from the handoff; the safety layer."""
 
-    def __call__(self, chunk: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Joint targets (H, n) and whether the chunk is valid (every waypoint feasible)."""
+    def __call__(self, chunk: np.ndarray, seed: np.ndarray, command: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Joint targets (H, n) and whether the chunk is valid (every waypoint feasible), from the
+        rolled handoff setpoint q_{r+k} (`seed`, n) or the last outgoing command u_{r+k-1}
+        (`command`, n), which the mapper chooses (`ChunkIK.handoff_seed`)."""
 
 
 class DelaySchedule(Protocol):
@@ -380,7 +382,8 @@ class AsyncExecutor:
             log.events.append(ExecutorEvent(cycle, "short_chunk", f"chunk of {chunk.shape[0]} entries, {skip} already due"))
             return None
         try:
-            targets, valid = self.mapper(chunk[skip:], pending.request.handoff.handoff.q)
+            handoff = pending.request.handoff.handoff
+            targets, valid = self.mapper(chunk[skip:], handoff.q, handoff.command)
         except ValueError as exc:
             log.events.append(ExecutorEvent(cycle, "invalid_chunk", f"{type(exc).__name__}: {exc}"))
             return None

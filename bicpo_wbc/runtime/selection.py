@@ -2,7 +2,8 @@
 
 For one request the source samples N chunks for the same condition (one batch of N copies of
 the request's PolicyBatch, the noise drawn from the source's generator), maps each from the
-rolled handoff state q_{r+k} with the executor's IK (`ChunkIK.solve` in task space,
+rolled handoff (the setpoint q_{r+k} or the last outgoing command u_{r+k-1}, as the IK's
+`IKConfig.seed` says) with the executor's IK (`ChunkIK.solve` in task space,
 `ChunkIK.project` in joint space, after skipping the entries that execute before the handoff),
 and scores its first joint target a_0 against the request's last two outgoing commands:
 
@@ -12,7 +13,7 @@ as the offline measure scores a sample (`bicpo_wbc.offline.score_requests`) and 
 stage ranks candidates (`bicpo_wbc.train.candidates`). A candidate is invalid where its mapping
 is: non-finite, a degenerate chunk, an infeasible waypoint, or an unsafe one (a waypoint that had
 to hold its previous target, `Clamp.HOLD`). The valid candidate of lowest J_cont is returned;
-invalid ones are never chosen. When all N are invalid (or q_{r+k} is no safe seed), candidate 0
+invalid ones are never chosen. When all N are invalid (or the handoff is no safe seed), candidate 0
 is returned, as the plain source would return its one chunk: the executor's own mapper then
 decides whether it runs. It is the online upper bound that a preference stage distils offline.
 
@@ -60,19 +61,22 @@ class Selection:
     chosen: int
 
 
-def checked_targets(ik: ChunkIK, actions: np.ndarray, seed: np.ndarray, space: str) -> np.ndarray | None:
+def checked_targets(
+    ik: ChunkIK, actions: np.ndarray, seed: np.ndarray, space: str, command: np.ndarray | None = None
+) -> np.ndarray | None:
     """The joint targets (H', n) that ChunkIK maps the de-normalized actions (H', d_a) of the
-    layout's action `space` ("task" or "joint") to from `seed` (n,), or None when they are invalid
-    (see the module docstring).
+    layout's action `space` ("task" or "joint") to from the handoff setpoint `seed` (n,) or the
+    last outgoing command `command` (n,), as the executor's mapper chooses
+    (`ChunkIK.handoff_seed`), or None when they are invalid (see the module docstring).
 
     Raises:
-        InvalidSeedError: `seed` is not a safe IK seed.
+        InvalidSeedError: the chosen seed is not a safe IK seed.
     """
     if not np.isfinite(actions).all():
         return None
     solve = ik.solve if space == "task" else ik.project
     try:
-        result = solve(actions, seed)
+        result = solve(actions, ik.handoff_seed(seed, command))
     except InvalidChunkError:  # NonFiniteInputError included; InvalidSeedError is not one
         return None
     unsafe = any(report.flags & Clamp.HOLD for report in result.reports)
@@ -85,7 +89,7 @@ def select_candidate(
     chunks: np.ndarray, request: ChunkRequest, ik: ChunkIK, space: str, skip: int
 ) -> Selection:  # fmt: skip
     """Score N de-normalized candidate chunks (N, H, d_a) for `request` and pick one (`Selection`):
-    each mapped from the request's q_{r+k} after its first `skip` entries, its a_0 scored by
+    each mapped from the request's handoff after its first `skip` entries, its a_0 scored by
     J_cont against the request's outgoing commands (k >= 2 of them).
 
     Raises:
@@ -97,11 +101,11 @@ def select_candidate(
         raise SelectionError(f"candidates of shape {chunks.shape}: expected (N >= 1, H > {skip}, d_a)")
     costs = np.full(chunks.shape[0], np.inf)
     valid = np.zeros(chunks.shape[0], dtype=bool)
-    seed = request.handoff.handoff.q
+    handoff = request.handoff.handoff
     scales = ik.spec.channel_scales
     for j, chunk in enumerate(chunks):
         try:
-            targets = checked_targets(ik, chunk[skip:], seed, space)
+            targets = checked_targets(ik, chunk[skip:], handoff.q, space, handoff.command)
         except InvalidSeedError:  # an unsafe handoff state: the IK maps no candidate from it
             break
         if targets is None:

@@ -294,17 +294,18 @@ def map_candidate(
     ik: ChunkIK, requests: RequestBuffer, request: int, chunk: np.ndarray, normalizer: Normalizer
 ) -> np.ndarray | None:
     """The joint targets (H - skip, n) of a normalized candidate chunk (H, d_a) for request
-    `request`, mapped by ChunkIK from q_{r+k} after skipping the entries that execute before the
-    handoff; None when the candidate is invalid: non-finite, degenerate, an infeasible waypoint,
+    `request`, mapped by ChunkIK from q_{r+k} or u_{r+k-1} (the executor's choice,
+    `ChunkIK.handoff_seed`) after skipping the entries that execute before the handoff; None when the candidate is invalid: non-finite, degenerate, an infeasible waypoint,
     or unsafe (a waypoint that had to hold its previous target, `Clamp.HOLD`).
 
     Raises:
-        InvalidSeedError: the request's q_{r+k} is not a safe seed.
+        InvalidSeedError: the request's seed is not a safe one.
     """
     if not np.isfinite(chunk).all():
         return None
     actions = normalizer.unnormalize_actions(chunk.astype(np.float64))[requests.skip(request):]
-    return checked_targets(ik, actions, requests.handoff_q[request], requests.action_space)
+    command = requests.outgoing[request, -1]  # u_{r+k-1}
+    return checked_targets(ik, actions, requests.handoff_q[request], requests.action_space, command)
 
 
 @dataclass(frozen=True)
@@ -368,7 +369,7 @@ def rank_candidates(
     a_0 and the outgoing (u_{r+k-2}, u_{r+k-1}) with the robot's channel scales; each pair of
     valid candidates whose reference energies are within max_energy_gap and whose costs differ by
     more than the margin is a preference, and the pairs_per_request with the largest margins
-    are kept. A request whose q_{r+k} is not a safe IK seed yields none. meta["dropped"] counts
+    are kept. A request whose seed is not a safe IK seed yields none. meta["dropped"] counts
     what was left out.
     """
     config = candidates.config
