@@ -95,7 +95,7 @@ def replay(bundle, robot: str, recorded, candidates: tuple[int, ...]) -> dict[in
             for n in order:
                 wall, cpu = time.perf_counter(), time.process_time()
                 chunk = sources[n](request)
-                targets, _ = mapper(chunk[skip:], request.handoff.handoff.q)
+                targets, _ = mapper(chunk[skip:], request.handoff.handoff.q, request.handoff.handoff.command)
                 out[n]["wall"].append(time.perf_counter() - wall)
                 out[n]["cpu"].append(time.process_time() - cpu)
                 costs = continuation_costs(targets[0], request.outgoing, scales)
