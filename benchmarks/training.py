@@ -2,8 +2,9 @@
 curves from one seed, and the peak memory of the imitation entry on a dataset of full size.
 
     python benchmarks/training.py data --out /tmp/demos --episodes 40 [--copies 1] [--cycles 137]
-    OMP_NUM_THREADS=1 python benchmarks/training.py throughput --data /tmp/demos --against REV
-    OMP_NUM_THREADS=1 python benchmarks/training.py curve --data /tmp/demos --against REV --steps 2000
+    OMP_NUM_THREADS=1 python benchmarks/training.py throughput --data /tmp/demos --against REV [--compile]
+    OMP_NUM_THREADS=1 python benchmarks/training.py curve --data /tmp/demos --against REV --steps 2000 \
+        [--compile] [--parallel]
     OMP_NUM_THREADS=1 python benchmarks/training.py memory --data /tmp/full [--against REV] --steps 300
 
 `data` records episodes in the Panda scene: the servo executes a smooth joint motion (a random
@@ -19,9 +20,13 @@ and new alternating, on the pipeline's BICPO-VLA settings (`ModelSize()`, propri
 
 - throughput: samples per second (of wall time and of the process's CPU time) of `Trainer.fit`
   (batch assembly, forward, backward, AdamW) over `--steps` steps after 3 untimed ones,
-  `--rounds` rounds each; the ratio of the medians.
+  `--rounds` rounds each; the ratio of the medians. `--compile` adds this tree with its networks
+  compiled (`bicpo_wbc.train.imitation.compile_networks`) to each round; its 3 untimed steps
+  hold the compilation, whose time it prints (the first round's compiles, later ones read
+  inductor's disk cache).
 - curve: the logged training losses (means over 50 steps) of `--steps` steps from one seed, old
-  against new, and new against new from another seed (the size of noise).
+  against new, and new against new from another seed (the size of noise); `--compile` trains
+  the new runs compiled, `--parallel` runs the three at once.
 - memory: peak RSS of `bicpo_wbc.train.imitation.train` (load, normalizer, pairs, split,
   `--steps` imitation steps with validation) in a fresh process.
 """
@@ -172,16 +177,21 @@ def _worker(task: dict) -> dict:
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         return {"peak_rss_mb": peak_mb, "seconds": time.perf_counter() - start}
     train, val, policy, count = _setup(task)
+    if task.get("compile"):
+        from bicpo_wbc.train.imitation import compile_networks
+
+        if not compile_networks(policy):
+            raise SystemExit("torch.compile is unavailable here")
     sampler = train.sampler(0.3)
     if task["kind"] == "throughput":
-        import copy
-
-        Trainer(copy.deepcopy(policy), sampler, None, config(3)).fit()
+        start, cpu = time.perf_counter(), time.process_time()
+        Trainer(policy, sampler, None, config(3)).fit()  # the untimed steps (and the compilation)
+        warmup = {"warmup_s": time.perf_counter() - start, "warmup_cpu_s": time.process_time() - cpu}
         start, cpu = time.perf_counter(), time.process_time()
         Trainer(policy, sampler, None, config(task["steps"], log_every=task["steps"])).fit()
         samples = 64 * task["steps"]
         return {"samples_per_s": samples / (time.perf_counter() - start),
-                "samples_per_cpu_s": samples / (time.process_time() - cpu), "pairs": count}  # fmt: skip
+                "samples_per_cpu_s": samples / (time.process_time() - cpu), "pairs": count, **warmup}  # fmt: skip
     history = Trainer(policy, sampler, val.batches(64), config(task["steps"], log_every=50,
                       val_every=task["steps"])).fit()  # fmt: skip
     return {
@@ -198,38 +208,57 @@ def _trees(against: str, scratch: Path) -> dict[str, Path]:
     return {"old": revision_tree(against, scratch / "old"), "new": REPO}
 
 
-def throughput(data: Path, against: str, steps: int, rounds: int) -> dict[str, list[float]]:
+def throughput(data: Path, against: str, steps: int, rounds: int, compiled: bool = False) -> dict[str, dict]:
     """Samples per second of wall time and of the process's CPU time (less moved by other
-    jobs on a shared machine), old and new alternating, `rounds` each; prints and returns them."""
-    rates: dict[str, dict[str, list[float]]] = {k: {"old": [], "new": []} for k in ("wall", "cpu")}
+    jobs on a shared machine), old and new (and new compiled) alternating, `rounds` each;
+    prints and returns them."""
+    runs = {"old": "old", "new": "new", **({"new, compiled": "new"} if compiled else {})}
+    rates: dict[str, dict[str, list[float]]] = {k: {name: [] for name in runs} for k in ("wall", "cpu")}
+    warmups: dict[str, list[tuple[float, float]]] = {name: [] for name in runs}
     with tempfile.TemporaryDirectory() as scratch:
         trees = _trees(against, Path(scratch))
         for _ in range(rounds):
-            for name, tree in trees.items():
-                result = run_worker(tree, {"kind": "throughput", "data": str(data), "seed": 0, "steps": steps})
+            for name, tree in runs.items():
+                task = {"kind": "throughput", "data": str(data), "seed": 0, "steps": steps, "compile": name != tree}
+                result = run_worker(trees[tree], task)
                 rates["wall"][name].append(result["samples_per_s"])
                 rates["cpu"][name].append(result["samples_per_cpu_s"])
+                warmups[name].append((result["warmup_s"], result["warmup_cpu_s"]))
     print(f"training throughput, batch 64, {steps} steps x {rounds} rounds, {result['pairs']} pairs "
           f"(old = training code of {against}):")  # fmt: skip
     for clock, per_tree in rates.items():
         for name, values in per_tree.items():
             listed = ", ".join(f"{r:.0f}" for r in values)
             print(f"  {name}, samples per {clock} s: {listed} (median {np.median(values):.0f})")
-        old, new = per_tree["old"], per_tree["new"]
-        rounds_text = ", ".join(f"{n / o:.2f}x" for o, n in zip(old, new))
-        print(f"  new / old ({clock}): {np.median(new) / np.median(old):.2f}x (per round: {rounds_text})")
-    return rates
+        for name in runs:
+            if name == "old":
+                continue
+            old, new = per_tree["old"], per_tree[name]
+            rounds_text = ", ".join(f"{n / o:.2f}x" for o, n in zip(old, new))
+            print(f"  {name} / old ({clock}): {np.median(new) / np.median(old):.2f}x (per round: {rounds_text})")
+    for name, times in warmups.items():
+        listed = ", ".join(f"{w:.1f} s ({c:.1f} s CPU)" for w, c in times)
+        print(f"  {name}, the 3 untimed steps (with any compilation) per round: {listed}")
+    return {"rates": rates, "warmups": warmups}
 
 
-def curve(data: Path, against: str, steps: int) -> None:
-    runs = {}
+def curve(data: Path, against: str, steps: int, compiled: bool = False, parallel: bool = False) -> None:
+    """Loss curves of old and new from seed 0 and of new from seed 1 (new compiled with
+    `compiled`), one after another or (`parallel`) at once; prints them side by side."""
+    from concurrent.futures import ThreadPoolExecutor
+
     with tempfile.TemporaryDirectory() as scratch:
         trees = _trees(against, Path(scratch))
-        for label, tree, seed in (("old, seed 0", trees["old"], 0), ("new, seed 0", trees["new"], 0),
-                                  ("new, seed 1", trees["new"], 1)):  # fmt: skip
-            runs[label] = run_worker(tree, {"kind": "curve", "data": str(data), "seed": seed, "steps": steps})
+        jobs = {"old, seed 0": (trees["old"], 0, False), "new, seed 0": (trees["new"], 0, compiled),
+                "new, seed 1": (trees["new"], 1, compiled)}  # fmt: skip
+        tasks = {label: (tree, {"kind": "curve", "data": str(data), "seed": seed, "steps": steps, "compile": c})
+                 for label, (tree, seed, c) in jobs.items()}  # fmt: skip
+        with ThreadPoolExecutor(max_workers=len(tasks) if parallel else 1) as pool:
+            futures = {label: pool.submit(run_worker, *args) for label, args in tasks.items()}
+            runs = {label: future.result() for label, future in futures.items()}
     old, new, other = (np.array(runs[k]["loss"]) for k in runs)
-    print(f"loss curves, {steps} steps, logged every 50 ({runs['old, seed 0']['pairs']} pairs, old = {against}):")
+    print(f"loss curves, {steps} steps, logged every 50 ({runs['old, seed 0']['pairs']} pairs, old = {against}"
+          f"{', new compiled' if compiled else ''}):")  # fmt: skip
     print(f"{'step':>6s} " + " ".join(f"{k:>12s}" for k in runs))
     for i in list(range(0, len(old), max(1, len(old) // 10))) + [len(old) - 1]:
         print(f"{50 * (i + 1):6d} " + " ".join(f"{v[i]:12.4f}" for v in (old, new, other)))
@@ -264,6 +293,10 @@ def main() -> None:
         p.add_argument("--steps", type=int, default={"throughput": 30, "curve": 2000, "memory": 300}[name])
         if name == "throughput":
             p.add_argument("--rounds", type=int, default=3)
+        if name in ("throughput", "curve"):
+            p.add_argument("--compile", action="store_true", help="the new tree's networks compiled as well")
+        if name == "curve":
+            p.add_argument("--parallel", action="store_true", help="the three runs at once")
     p = sub.add_parser("_worker")
     p.add_argument("task")
     args = parser.parse_args()
@@ -275,9 +308,9 @@ def main() -> None:
         path = record_dataset(args.out, args.episodes, args.copies, args.cycles)
         print(f"wrote {args.episodes * args.copies} episodes of {args.cycles} cycles to {path}")
     elif args.command == "throughput":
-        throughput(args.data, args.against, args.steps, args.rounds)
+        throughput(args.data, args.against, args.steps, args.rounds, args.compile)
     elif args.command == "curve":
-        curve(args.data, args.against, args.steps)
+        curve(args.data, args.against, args.steps, args.compile, args.parallel)
     else:
         memory(args.data, args.against, args.steps)
 

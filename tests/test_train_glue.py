@@ -425,3 +425,81 @@ def test_an_interrupted_stage_resumes_from_its_latest_checkpoint(dataset, tmp_pa
     a, b = load_bundle(whole, robot="panda").policy.state_dict(), load_bundle(resumed, robot="panda").policy.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert latest_checkpoint(tmp_path / "nothing") is None
+
+
+def _eager_backend_compile(monkeypatch):
+    """nn.Module.compile through dynamo with the eager backend: the compiled call path without
+    inductor's minutes of C++ compilation, and the same arithmetic as the uncompiled modules."""
+    compile_module = torch.nn.Module.compile
+    monkeypatch.setattr(torch.nn.Module, "compile", lambda self, **kw: compile_module(self, backend="eager"))
+
+
+def test_compiled_networks_keep_their_keys_and_their_bundles_load_into_an_uncompiled_policy(
+    dataset, panda, tmp_path, monkeypatch
+):
+    import copy
+
+    from bicpo_wbc.train.imitation import compile_networks
+    from test_bicpo_vla import make_batch
+
+    _eager_backend_compile(monkeypatch)
+    tokenizer, layout = suite_tokenizer("panda"), PairLayout()
+    policy = make_policy("bicpo", panda, layout, tokenizer, ModelSize(d_model=32, heads=2, layers=1))
+    eager = copy.deepcopy(policy)
+    assert compile_networks(policy)
+    compiled = [policy.generator.expert, *policy.history.blocks, policy.history.visual, policy.router]
+    assert all(m._compiled_call_impl is not None for m in compiled)
+    assert eager.generator.expert._compiled_call_impl is None
+    assert list(policy.state_dict()) == list(eager.state_dict())  # no "_orig_mod." prefixes
+    batch = make_batch(policy.config, torch.Generator().manual_seed(0), batch=3, steps=layout.history, objects=4)
+
+    def chunk(p):
+        with torch.no_grad():
+            return p.sample(p.condition(batch), generator=torch.Generator().manual_seed(1))
+
+    assert torch.equal(chunk(policy), chunk(eager))
+    loss = policy.loss(batch, generator=torch.Generator().manual_seed(2))
+    loss.backward()
+    torch.optim.SGD(policy.parameters(), lr=0.1).step()  # weights the eager copy does not have
+    path = save_bundle(tmp_path / "b", robot="panda", kind="bicpo", policy=policy, tokenizer=tokenizer,
+                       normalizer=Normalizer.from_stats(dataset.stats, "task"), layout=layout)  # fmt: skip
+    loaded = load_bundle(path, robot="panda").policy
+    assert loaded.generator.expert._compiled_call_impl is None
+    assert list(loaded.state_dict()) == list(policy.state_dict())
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), policy.state_dict().values()))
+    assert torch.equal(chunk(loaded), chunk(policy)) and not torch.equal(chunk(loaded), chunk(eager))
+
+
+def test_training_compiled_learns_what_eager_training_learns(dataset, tmp_path, monkeypatch):
+    """Both stages (the warm-up trains the continuation pathway alone, so the compiled modules
+    see other parameters frozen) give the bundles eager training gives, with the same keys."""
+    from bicpo_wbc.train.imitation import train
+
+    kwargs = dict(steps=2, warmup_steps=2, lr=1e-3, batch_size=4, size=ModelSize(16, 2, 1), progress=False)
+    eager = train("bicpo", "panda", dataset.root, tmp_path / "eager", **kwargs)
+    _eager_backend_compile(monkeypatch)
+    compiled = train("bicpo", "panda", dataset.root, tmp_path / "compiled", compiled=True, **kwargs)
+    for stage in ("imitation", "warmup"):
+        a = load_bundle(eager[stage], robot="panda").policy.state_dict()
+        b = load_bundle(compiled[stage], robot="panda").policy.state_dict()
+        assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_without_a_working_torch_compile_the_policy_trains_eagerly(panda, monkeypatch):
+    from bicpo_wbc.train.imitation import compile_networks, main
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(torch, "compile", broken)
+    policy = make_policy("bicpo", panda, PairLayout(), suite_tokenizer("panda"), ModelSize(16, 2, 1))
+    with pytest.warns(UserWarning, match="no C\\+\\+ compiler"):
+        assert not compile_networks(policy)
+    assert policy.generator.expert._compiled_call_impl is None
+    host = make_policy("flow-matching", panda, PairLayout(alignment="request"), suite_tokenizer("panda"),
+                       ModelSize(16, 2, 1))  # fmt: skip
+    with pytest.raises(ValueError, match="not a FlowMatchingPolicy"):
+        compile_networks(host)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--robot", "panda", "--data", "d", "--policy", "legato", "--compile", "--out", "o"])
+    assert exit_info.value.code == 2

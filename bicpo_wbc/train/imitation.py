@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -141,6 +142,33 @@ def make_policy(
     return TrainingRTCPolicy(TrainingRTCConfig(**dataclasses.asdict(flow), max_delay=max(layout.delays)))
 
 
+def compile_networks(policy) -> bool:
+    """Compile BICPO-VLA's heaviest networks in place with torch.compile (inductor; C++ kernels on
+    the CPU): the flow expert, the Mamba blocks, the visual selector and the instruction router.
+    `nn.Module.compile` keeps the modules and their parameters where they are, so the state dict,
+    checkpoints and bundles have the same keys as an uncompiled policy's and load into one as
+    they are. Compilation happens at the first steps (minutes; a disk cache serves later runs of
+    the same code and shapes) and again where a stage trains other parameters or a batch has
+    another shape. Returns True; False, with a warning, where torch cannot compile here (a
+    small probe fails, e.g. without a C++ compiler), the policy left as it was (eager).
+
+    Raises:
+        ValueError: `policy` is not a BicpoVLA.
+    """
+    if not isinstance(policy, BicpoVLA):
+        raise ValueError(f"compile_networks compiles BICPO-VLA's networks, not a {type(policy).__name__}")
+    try:
+        torch.compile(lambda x: x * 2.0 + 1.0)(torch.ones(2))
+    except Exception as exc:  # any failure of dynamo, inductor or the C++ toolchain: train eagerly
+        warnings.warn(f"torch.compile is unavailable here ({type(exc).__name__}: {exc}); training eagerly", stacklevel=2)
+        return False
+    modules = [policy.generator.expert, *policy.history.blocks, policy.history.visual, policy.router]
+    for module in modules:
+        if module is not None:
+            module.compile()
+    return True
+
+
 def demonstration_pairs(
     data: Path, robot: robots.Robot, tokenizer: WordTokenizer, layout: PairLayout, normalizer: Normalizer | None = None
 ) -> tuple[Pairs, Normalizer]:
@@ -184,6 +212,7 @@ def train(
     proprio: str = "position_velocity",
     history_dropout: float = 0.0,
     warmup_trains: str = "continuation",
+    compiled: bool = False,
 ) -> dict[str, Path]:
     """Train `kind` on the demonstrations in `data`; returns the written bundle folders.
 
@@ -195,9 +224,10 @@ def train(
     kind, `variant` overrides fields of its config (see make_policy), `proprio` picks the
     proprio features (`PairLayout.proprio`), `history_dropout` the share of training pairs seen
     with their history cut to the request's step (`Pairs.sampler`), and a BICPO-VLA imitation
-    bundle already in `out/imitation` is continued from instead of trained again. The bundles'
-    normalizer holds the dataset's statistics and the pairs' handoff statistics
-    (`with_handoff_normalized`)."""
+    bundle already in `out/imitation` is continued from instead of trained again. `compiled`
+    compiles BICPO-VLA's networks (`compile_networks`; eager where torch cannot compile; the
+    hosts always train eagerly). The bundles' normalizer holds the dataset's statistics and the
+    pairs' handoff statistics (`with_handoff_normalized`)."""
     if warmup_trains not in TRAINED_SCOPES:
         raise ValueError(f"warmup_trains {warmup_trains!r}: expected one of {', '.join(TRAINED_SCOPES)}")
     torch.manual_seed(seed)
@@ -219,6 +249,8 @@ def train(
         policy.load_state_dict(load_bundle(out / "imitation", robot=robot_name, kind="bicpo").policy.state_dict())
         written["imitation"] = out / "imitation"
         stages = stages[1:]
+    if compiled and kind == "bicpo":
+        compile_networks(policy)
     recipe = {"data": str(data), "episodes": int(pairs.frames.start.size), "seed": seed, "batch_size": batch_size,
               "history_dropout": history_dropout, "size": dataclasses.asdict(size), "variant": variant or {}}  # fmt: skip
     for fit in stages:
@@ -310,6 +342,7 @@ def continue_training(
     progress: bool = True,
     history_dropout: float = 0.0,
     trains: str = "all",
+    compiled: bool = False,
 ) -> Path:
     """Train the BICPO-VLA bundle at `source` further on the episodes in `data` (for instance
     the demonstrations plus a new round of corrections); returns the bundle written to
@@ -318,7 +351,8 @@ def continue_training(
     bundle then feeds). The learning rate follows a fresh cosine schedule peaking at `lr`.
     `trains` "continuation" updates only BicpoVLA.continuation_parameters (P_psi, W_g and the
     expert's attention, MLPs and head, as DPO does), the semantic pathway that identifies the
-    behavior frozen; "all" updates every parameter.
+    behavior frozen; "all" updates every parameter. `compiled` compiles the networks
+    (`compile_networks`).
 
     The source's tokenizer, layout and normalizer are kept, its handoff statistics included, so
     the continued policy reads its inputs exactly as the source did; `data`'s own statistics
@@ -338,6 +372,8 @@ def continue_training(
     if bundle.normalizer.handoff_mean is None:
         raise ValueError(f"{source}: its normalizer has no handoff statistics to keep")
     torch.manual_seed(seed)
+    if compiled:
+        compile_networks(bundle.policy)
     pairs, _ = demonstration_pairs(data, robots.load_robot(robot_name), bundle.tokenizer, bundle.layout,
                                    bundle.normalizer)  # fmt: skip
     train_pairs, val_pairs = pairs.split(0.1, seed)
@@ -369,12 +405,17 @@ def main(argv: list[str] | None = None) -> None:
                         help="with --continue-from: every parameter, or only the continuation pathway")
     parser.add_argument("--batch-size", type=positive_int, default=64)
     parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--compile", action="store_true",
+                        help="compile BICPO-VLA's networks with torch.compile (minutes at the start; "
+                             "docs/BENCHMARKS.md gives the break-even)")
     parser.add_argument("--out", required=True, type=Path)
     args = parser.parse_args(argv)
     if (args.policy is None) == (args.continue_from is None):
         parser.error("give exactly one of --policy and --continue-from")
+    if args.compile and args.policy not in (None, "bicpo"):
+        parser.error("--compile compiles BICPO-VLA's networks; the hosts train eagerly")
     kwargs = {"steps": args.steps, "lr": args.lr, "seed": args.seed, "batch_size": args.batch_size,
-              "history_dropout": args.history_dropout}  # fmt: skip
+              "history_dropout": args.history_dropout, "compiled": args.compile}  # fmt: skip
     if args.continue_from is not None:
         written = {args.stage: continue_training(args.continue_from, args.robot, args.data, args.out,
                                                  stage=args.stage, trains=args.trains, **kwargs)}  # fmt: skip
