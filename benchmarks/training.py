@@ -12,10 +12,10 @@ phase, amplitude and frequency per episode and joint) under an instruction of th
 `--copies` repeats the recorded episodes to reach a dataset's size without simulating it all
 (pair building and memory depend on the number of cycles, not on their variety).
 
-"The old code" is this working tree with the training code of revision REV: the files of
-`TRAINING_FILES` as they were at REV, everything else as it is now (so both read the same
-dataset format). Each measurement runs in its own process (`PYTHONPATH` the tree's copy), old
-and new alternating, on the pipeline's BICPO-VLA settings (`ModelSize()`, proprio
+"The old code" is the packages as they were at revision REV (whose training code is
+`TRAINING_FILES`; the modules those import have moved since, so the whole packages are taken,
+and REV must read the dataset that this tree writes). Each measurement runs in its own process
+(`PYTHONPATH` the tree's copy), old and new alternating, on the pipeline's BICPO-VLA settings (`ModelSize()`, proprio
 "position_pose", history dropout 0.3, batch 64, lr 1e-3):
 
 - throughput: samples per second (of wall time and of the process's CPU time) of `Trainer.fit`
@@ -38,7 +38,6 @@ import json
 import os
 import platform
 import resource
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -67,17 +66,14 @@ _PACKAGES = ("robots", "controllers", "policies", "bicpo_wbc")
 
 
 def revision_tree(revision: str, dest: Path) -> Path:
-    """A copy of this tree's packages in `dest` with TRAINING_FILES as of `revision`."""
-    for package in _PACKAGES:
-        shutil.copytree(REPO / package, dest / package, ignore=shutil.ignore_patterns("__pycache__", "checkpoints"))
+    """The packages of `_PACKAGES` as of `revision` (`git archive`) in `dest`."""
     listed = subprocess.run(["git", "ls-tree", "-r", "--name-only", revision, "--", *TRAINING_FILES], cwd=REPO,
                             check=True, capture_output=True, text=True).stdout.split()  # fmt: skip
     if not listed:
         raise SystemExit(f"revision {revision!r} holds none of {TRAINING_FILES}")
-    for path in listed:
-        text = subprocess.run(["git", "show", f"{revision}:{path}"], cwd=REPO, check=True, capture_output=True).stdout
-        (dest / path).parent.mkdir(parents=True, exist_ok=True)
-        (dest / path).write_bytes(text)
+    dest.mkdir(parents=True, exist_ok=True)
+    archive = subprocess.run(["git", "archive", revision, *_PACKAGES], cwd=REPO, check=True, capture_output=True)
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive.stdout, check=True)
     return dest
 
 
@@ -143,11 +139,17 @@ def _setup(task: dict):
 
     import robots
     from bicpo_wbc.data import load_dataset
-    from bicpo_wbc.runtime.features import PairLayout
     from bicpo_wbc.sim.observations import MAX_OBJECTS
-    from bicpo_wbc.train.batches import build_pairs, dataset_normalizer, with_handoff_normalized
+    from bicpo_wbc.train.batches import build_pairs, with_handoff_normalized
     from bicpo_wbc.train.imitation import ModelSize, make_policy, suite_tokenizer
 
+    try:
+        from bicpo_wbc.runtime.features import PairLayout
+        from bicpo_wbc.train.batches import dataset_normalizer
+    except ImportError:  # a revision before bicpo_wbc.runtime: the layout and normalizer lived in batches
+        from bicpo_wbc.train.batches import Normalizer, PairLayout
+
+        dataset_normalizer = Normalizer.from_dataset
     torch.set_num_threads(1)
     dataset = load_dataset(task["data"])
     robot = robots.load_robot(dataset.robot)
