@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from bicpo_wbc.data import load_dataset, write_dataset
-from bicpo_wbc.runtime.bundle import BundleError, load_bundle, save_bundle
+from bicpo_wbc.runtime.bundle import BundleError, load_bundle, save_bundle, save_rtc_bundle
 from bicpo_wbc.runtime.features import (
     ROTATION_STD_FLOOR,
     STD_FLOOR,
@@ -25,6 +25,7 @@ from bicpo_wbc.train.referents import named_objects
 from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
 from policies.base import PolicyBatch
+from policies.rtc import RTCConfig
 from recorded import moving_episode
 
 
@@ -400,10 +401,33 @@ def test_continued_training_starts_from_the_bundle_and_keeps_its_normalization(d
         continue_training(source, "panda", other.root, tmp_path / "x", stage="dpo", steps=1, lr=1e-3)
     with pytest.raises(ValueError, match="trains 'some'"):
         continue_training(source, "panda", other.root, tmp_path / "x", stage="warmup", steps=1, lr=1e-3, trains="some")
-    host = train("flow-matching", "panda", dataset.root, tmp_path / "host", steps=1, batch_size=4, size=size,
+
+
+@pytest.mark.parametrize("kind", ["flow-matching", "legato", "training-rtc"])
+def test_a_host_continues_its_one_stage_from_its_bundle(kind, dataset, tmp_path):
+    from bicpo_wbc.train.imitation import continue_training, train
+
+    size = ModelSize(16, 2, 1)
+    host = train(kind, "panda", dataset.root, tmp_path / "host", steps=2, lr=1e-3, batch_size=4, size=size,
                  progress=False)["imitation"]  # fmt: skip
-    with pytest.raises(ValueError, match="'flow-matching' bundle"):
-        continue_training(host, "panda", other.root, tmp_path / "y", stage="imitation", steps=1, lr=1e-3)
+    before = load_bundle(host, robot="panda")
+    path = continue_training(host, "panda", dataset.root, tmp_path / "more", stage="imitation", steps=2, lr=1e-3,
+                             batch_size=4, progress=False)  # fmt: skip
+    after = load_bundle(path, robot="panda")
+    assert path == tmp_path / "more" / "final" and after.kind == kind and after.handoff_active == before.handoff_active
+    assert after.layout == before.layout and (path / "normalizer.json").read_text() == (host / "normalizer.json").read_text()
+    moved = [(p - q).abs().max().item() for p, q in zip(after.policy.parameters(), before.policy.parameters())]
+    assert 1e-4 < max(moved) < 5e-3  # two AdamW steps on the host's own weights
+    assert after.recipe["continued_from"] == str(host) and after.recipe["stages"][-1]["steps"] == 2
+    with pytest.raises(ValueError, match="one stage, imitation of every parameter"):
+        continue_training(host, "panda", dataset.root, tmp_path / "x", stage="warmup", steps=1, lr=1e-3)
+    with pytest.raises(ValueError, match="one stage, imitation of every parameter"):
+        continue_training(host, "panda", dataset.root, tmp_path / "x", stage="imitation", steps=1, lr=1e-3,
+                          trains="continuation")  # fmt: skip
+    if kind == "flow-matching":
+        rtc = save_rtc_bundle(tmp_path / "rtc", host=host, rtc=RTCConfig())
+        with pytest.raises(ValueError, match="continue its flow-matching host"):
+            continue_training(rtc, "panda", dataset.root, tmp_path / "z", stage="imitation", steps=1, lr=1e-3)
 
 
 def test_an_interrupted_stage_resumes_from_its_latest_checkpoint(dataset, tmp_path):

@@ -344,11 +344,13 @@ def continue_training(
     trains: str = "all",
     compiled: bool = False,
 ) -> Path:
-    """Train the BICPO-VLA bundle at `source` further on the episodes in `data` (for instance
-    the demonstrations plus a new round of corrections); returns the bundle written to
-    `out/imitation` (stage "imitation": handoff features held at zero, as in imitation) or
-    `out/final` (stage "warmup": the continuation warm-up, handoff features active, which the
-    bundle then feeds). The learning rate follows a fresh cosine schedule peaking at `lr`.
+    """Train the bundle at `source` further on the episodes in `data` (for instance the
+    demonstrations plus a new round of corrections, or the same data at a larger budget);
+    returns the bundle written. BICPO-VLA: to `out/imitation` (stage "imitation": handoff
+    features held at zero, as in imitation) or `out/final` (stage "warmup": the continuation
+    warm-up, handoff features active, which the bundle then feeds). A host (flow matching,
+    Legato, training-time RTC): its one stage, "imitation" of every parameter, as `train` fits
+    it, to `out/final`. The learning rate follows a fresh cosine schedule peaking at `lr`.
     `trains` "continuation" updates only BicpoVLA.continuation_parameters (P_psi, W_g and the
     expert's attention, MLPs and head, as DPO does), the semantic pathway that identifies the
     behavior frozen; "all" updates every parameter. `compiled` compiles the networks
@@ -360,15 +362,20 @@ def continue_training(
 
     Raises:
         ValueError: `stage` is not one of CONTINUED_STAGES, `trains` not one of TRAINED_SCOPES,
-            the source is not a BICPO-VLA bundle, or `data` holds another robot's episodes.
+            the source is an RTC bundle (no weights of its own) or a host asked for another
+            stage or scope, or `data` holds another robot's episodes.
     """
     if stage not in CONTINUED_STAGES:
         raise ValueError(f"stage {stage!r}: expected one of {', '.join(CONTINUED_STAGES)}")
     if trains not in TRAINED_SCOPES:
         raise ValueError(f"trains {trains!r}: expected one of {', '.join(TRAINED_SCOPES)}")
     bundle = load_bundle(source, robot=robot_name)
-    if bundle.kind != "bicpo":
-        raise ValueError(f"{source}: a {bundle.kind!r} bundle; continue_training continues BICPO-VLA")
+    host = bundle.kind != "bicpo"
+    if bundle.kind == "rtc":
+        raise ValueError(f"{source}: an RTC bundle holds no weights of its own; continue its flow-matching host")
+    if host and (stage != "imitation" or trains != "all"):
+        raise ValueError(f"{source}: a {bundle.kind!r} host has one stage, imitation of every parameter "
+                         f"(got stage {stage!r}, trains {trains!r})")  # fmt: skip
     if bundle.normalizer.handoff_mean is None:
         raise ValueError(f"{source}: its normalizer has no handoff statistics to keep")
     torch.manual_seed(seed)
@@ -377,13 +384,13 @@ def continue_training(
     pairs, _ = demonstration_pairs(data, robots.load_robot(robot_name), bundle.tokenizer, bundle.layout,
                                    bundle.normalizer)  # fmt: skip
     train_pairs, val_pairs = pairs.split(0.1, seed)
-    imitation = stage == "imitation"
+    imitation = stage == "imitation" and not host  # a host's one stage sees the pairs whole, as `train` fits it
     fit = _StageFit(stage, _without_handoff if imitation else (lambda p: p), not imitation, steps, lr, trains)
     bundle_dir = out / ("imitation" if imitation else "final")
     recipe = {"continued_from": str(source), "source_recipe": bundle.recipe, "source_commit": bundle.commit,
               "data": str(data), "episodes": int(pairs.frames.start.size), "seed": seed, "batch_size": batch_size,
               "history_dropout": history_dropout}  # fmt: skip
-    return _fit_stage(bundle.policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, "bicpo",
+    return _fit_stage(bundle.policy, train_pairs, val_pairs, fit, out, bundle_dir, robot_name, bundle.kind,
                       bundle.tokenizer, bundle.normalizer, bundle.layout, batch_size=batch_size, seed=seed,
                       progress=progress, history_dropout=history_dropout, recipe=recipe)  # fmt: skip
 
@@ -395,7 +402,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--policy", choices=["bicpo", "flow-matching", "legato", "training-rtc"],
                         help="policy kind to train from scratch (or --continue-from)")
     parser.add_argument("--continue-from", type=Path, metavar="BUNDLE",
-                        help="a BICPO-VLA bundle to train further on --data (one --stage)")
+                        help="a bundle to train further on --data (one --stage; a host: imitation)")
     parser.add_argument("--stage", choices=CONTINUED_STAGES, default="imitation",
                         help="the stage --continue-from trains (default imitation)")
     parser.add_argument("--steps", type=positive_int, default=3000, help="optimizer steps per stage")
