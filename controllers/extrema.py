@@ -195,26 +195,16 @@ def _widen(
             low = x
         elif x > high:
             high = x
+        # the zeros of the velocity: two roots with jerk, -v0 / a0 without, none otherwise
+        zeros: tuple[float, ...] = ()
         if jerk > _EPS or jerk < -_EPS:
             discriminant = a0 * a0 - 2.0 * jerk * v0
             if discriminant >= 0.0:
                 root = math.sqrt(discriminant)
-                zero = (-a0 + root) / jerk
-                if 0.0 < zero < duration:
-                    x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
-                    if x < low:
-                        low = x
-                    elif x > high:
-                        high = x
-                zero = (-a0 - root) / jerk
-                if 0.0 < zero < duration:
-                    x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
-                    if x < low:
-                        low = x
-                    elif x > high:
-                        high = x
+                zeros = ((-a0 + root) / jerk, (-a0 - root) / jerk)
         elif a0 > _EPS or a0 < -_EPS:
-            zero = v0 / -a0
+            zeros = (v0 / -a0,)
+        for zero in zeros:
             if 0.0 < zero < duration:
                 x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
                 if x < low:
