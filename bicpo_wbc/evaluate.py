@@ -9,8 +9,9 @@ suite's scene with seed (seed, i) and draws its instruction (or chain) from that
 methods face identical scenes and instructions. Per episode: success of each instruction, the
 chain depth reached, and the mean J_jump and J_trend of its handoffs (joint space, channel
 scales, eq:preference_cost). Each table reports per row the mean costs per handoff with
-bootstrap intervals over episodes, the seam ratio, the share of catastrophic handoffs and the
-costs of the successful episodes, and under it the first row paired against the others
+bootstrap intervals over episodes, the seam ratio, the share of catastrophic handoffs, the
+servo setpoint's lag behind the last command at the handoff, and the costs of the successful
+episodes, and under it the first row paired against the others
 (`bicpo_wbc.stats`: success difference and McNemar test, cost ratios).
 
     python -m bicpo_wbc.evaluate --bundle bicpo_wbc/checkpoints/panda/flow-matching --best-of 1,8
@@ -54,6 +55,7 @@ from bicpo_wbc.runtime.selection import BestOfSource
 from bicpo_wbc.runtime.source import bundle_source, policy_ik_config
 from bicpo_wbc.sim import Scene, make_scene, sample_chain, sample_task, scene_observer
 from controllers.ik import ChunkIK, IKConfig
+from controllers.safety import IKConfigError
 
 #: Simulated time a policy gets per instruction, s.
 POLICY_SECONDS = {"panda": 20.0, "aloha": 25.0}
@@ -85,11 +87,13 @@ class Method:
     the paper's two expert evaluations); other kinds ignore it. `best_of` N > 1 executes the
     valid one of N same-condition candidates with the lowest J_cont (`bicpo_wbc.runtime.selection`,
     mapped with the row's own IK); 1 is plain sampling. `kind` "expert" is the scripted expert
-    instead of a policy (no bundle; build it with `expert_method`).
+    instead of a policy (no bundle; build it with `expert_method`). `ik` overrides fields of the
+    policy's IK configuration (`policy_ik_config`), as (name, value) pairs, e.g.
+    (("seed", "command"), ("stream_acceleration", 0.5)).
 
     Raises:
         EvaluationError: an unknown kind, a policy without a bundle, an expert with one, best_of
-            below 1 or above 1 for the expert.
+            below 1 or above 1 for the expert, IK overrides on the expert's row.
     """
 
     name: str
@@ -98,6 +102,7 @@ class Method:
     sampling_steps: int | None = None
     kind: Literal["policy", "expert"] = "policy"
     best_of: int = 1
+    ik: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self):
         if self.kind not in ("policy", "expert"):
@@ -105,11 +110,25 @@ class Method:
         if self.best_of < 1 or (self.kind == "expert" and self.best_of != 1):
             wanted = "1 for the scripted expert" if self.kind == "expert" else "at least 1"
             raise EvaluationError(f"method {self.name!r}: best_of = {self.best_of}, expected {wanted}")
+        if self.ik and self.kind == "expert":
+            raise EvaluationError(f"method {self.name!r}: the scripted expert keeps its own IK configuration")
         if (self.bundle is None) != (self.kind == "expert"):
             wanted = "no bundle" if self.kind == "expert" else "a bundle folder"
             raise EvaluationError(
                 f"method {self.name!r} of kind {self.kind!r}: bundle {self.bundle}, expected {wanted}"
             )
+
+    def ik_config(self, robot: str) -> IKConfig:
+        """The IK configuration of this row's policy on `robot`: `policy_ik_config` with `ik`.
+
+        Raises:
+            IKConfigError: an override that names no IKConfig field, or a bad value.
+        """
+        config = policy_ik_config(robot)
+        unknown = sorted(set(dict(self.ik)) - {f.name for f in dataclasses.fields(config)})
+        if unknown:
+            raise IKConfigError(f"method {self.name!r}: IK overrides name no IKConfig field: {unknown}")
+        return dataclasses.replace(config, **dict(self.ik))
 
 
 def seed_set(name: str) -> int:
@@ -138,8 +157,9 @@ class MethodResult:
     raised in the policy said (the executor skipped those requests).
 
     Per episode: `success` of each instruction, chain `depth`, the mean `jump` and `trend` of its
-    handoffs, and of each handoff (H_i,) its J_jump (`handoff_jump`), J_trend (`handoff_trend`)
-    and seam ratio (`seam`, `bicpo_wbc.runtime.costs.seam_ratios`), rad^2 and dimensionless.
+    handoffs, and of each handoff (H_i,) its J_jump (`handoff_jump`), J_trend (`handoff_trend`),
+    seam ratio (`seam`, `bicpo_wbc.runtime.costs.seam_ratios`) and the servo setpoint's lag
+    behind the last command (`handoff_lag`, `HandoffRecord.lag`), rad^2 and dimensionless.
     """
 
     name: str
@@ -153,6 +173,7 @@ class MethodResult:
     handoff_jump: list[np.ndarray] = field(default_factory=list)
     handoff_trend: list[np.ndarray] = field(default_factory=list)
     seam: list[np.ndarray] = field(default_factory=list)
+    handoff_lag: list[np.ndarray] = field(default_factory=list)
     results: list[EpisodeResult] = field(default_factory=list)
     policy_errors: list[str] = field(default_factory=list)
 
@@ -325,6 +346,7 @@ def evaluate_settings(
             result.trend.append(episode.trend)
             result.handoff_jump.append(np.array([h.jump for h in handoffs], dtype=np.float64))
             result.handoff_trend.append(np.array([h.trend for h in handoffs], dtype=np.float64))
+            result.handoff_lag.append(np.array([h.lag for h in handoffs], dtype=np.float64))
             commands = np.array(list(episode.log.commands), dtype=np.float64).reshape(-1, len(scales))
             cycles = np.array([h.cycle for h in handoffs], dtype=np.int64)
             result.seam.append(seam_ratios(commands, cycles, scales))
@@ -382,7 +404,7 @@ def _workbench(method: Method, robot: str, stamp: tuple[int, int]) -> _Bench:
     bundle = load_bundle(method.bundle, robot=robot)
     if method.sampling_steps is not None and bundle.kind == "bicpo":
         bundle.policy.config = dataclasses.replace(bundle.policy.config, sampling_steps=method.sampling_steps)
-    ik = ChunkIK(scene.robot, policy_ik_config(robot), table=scene.table)
+    ik = ChunkIK(scene.robot, method.ik_config(robot), table=scene.table)
     mapper = ik.mapper(bundle.layout.action_space, accept_infeasible=True)
     return _Bench(scene, ik, mapper, MERGES[method.merge](), bundle.layout.stride, bundle, method.best_of)
 
@@ -428,8 +450,9 @@ def row_summary(r: MethodResult, *, resamples: int = stats.DEFAULT_RESAMPLES, se
     pooled over the episodes, with 95% cluster bootstrap intervals over episodes
     (`bicpo_wbc.stats.pooled_mean_interval`, `resamples` draws from `seed`) as [mean, low, high];
     beside them the median J_jump over handoffs, the handoffs with J_jump > CATASTROPHIC_JUMP,
-    the mean and median seam ratio (handoffs where it is defined), and the mean costs over the
-    episodes whose first instruction succeeded (nan without any).
+    the mean and median seam ratio (handoffs where it is defined), the mean setpoint lag and the
+    handoffs where it exceeds CATASTROPHIC_JUMP, and the mean costs over the episodes whose first
+    instruction succeeded (nan without any).
 
     Raises:
         StatsError: a row without episodes.
@@ -440,6 +463,7 @@ def row_summary(r: MethodResult, *, resamples: int = stats.DEFAULT_RESAMPLES, se
     jumps = np.concatenate(r.handoff_jump) if r.handoff_jump else np.zeros(0)
     seams = np.concatenate(r.seam) if r.seam else np.zeros(0)
     seams = seams[~np.isnan(seams)]
+    lags = np.concatenate(r.handoff_lag) if r.handoff_lag else np.zeros(0)
     ok = row["success"]
     counts_ok = row["counts"][ok].sum()
     return {
@@ -460,6 +484,8 @@ def row_summary(r: MethodResult, *, resamples: int = stats.DEFAULT_RESAMPLES, se
         "seam_ratio_mean": float(np.mean(seams)) if seams.size else math.nan,
         "seam_ratio_median": float(np.median(seams)) if seams.size else math.nan,
         "seam_ratio_handoffs": int(seams.size),
+        "setpoint_lag_mean": float(np.mean(lags)) if lags.size else math.nan,
+        "setpoint_lag_above_threshold": int(np.sum(lags > CATASTROPHIC_JUMP)),
         "successes": {
             "episodes": wins,
             "j_jump": float(row["jump_sums"][ok].sum() / counts_ok) if counts_ok else math.nan,
@@ -482,27 +508,30 @@ def _value(x: float, spec: str) -> str:
 
 
 def _shared_columns(s: dict) -> str:
-    """J_jump, J_trend, seam ratio, catastrophic share and success-only J_jump of a row."""
+    """J_jump, J_trend, seam ratio, catastrophic share, setpoint lag and success-only J_jump of a
+    row."""
     share = _value(s["catastrophic_share"], ".1%") + f" ({s['catastrophic_handoffs']}/{s['handoffs']})"
     seam = _value(s["seam_ratio_mean"], ".2f") + " (" + _value(s["seam_ratio_median"], ".2f") + ")"
-    return (f"{_cost(s['j_jump'])} | {_cost(s['j_trend'])} | {seam} | {share} | "
+    lag = _value(s["setpoint_lag_mean"], ".1e") + f" ({s['setpoint_lag_above_threshold']})"
+    return (f"{_cost(s['j_jump'])} | {_cost(s['j_trend'])} | {seam} | {share} | {lag} | "
             f"{_value(s['successes']['j_jump'], '.2e')} |")  # fmt: skip
 
 
 _COST_HEADER = (f"J_jump (rad²) [95% CI] | J_trend (rad²) [95% CI] | seam ratio mean (median) | "
-                f"J_jump > {CATASTROPHIC_JUMP} | J_jump, successes |")  # fmt: skip
+                f"J_jump > {CATASTROPHIC_JUMP} | setpoint lag (rad²), mean (> {CATASTROPHIC_JUMP}) | "
+                f"J_jump, successes |")  # fmt: skip
 
 
 def table(results: list[MethodResult], *, chains: bool = False) -> str:
     """A Markdown table: SR with its Wilson interval (for chains, success at depth 1..5 and the
     average chain length with its bootstrap interval instead), mean J_jump and J_trend per
     handoff with 95% bootstrap intervals over episodes, the mean (median) seam ratio, the share
-    of handoffs with J_jump > CATASTROPHIC_JUMP, and the mean J_jump of the successful episodes
-    (`row_summary`)."""
+    of handoffs with J_jump > CATASTROPHIC_JUMP, the mean setpoint lag (with the handoffs where it
+    exceeds that threshold), and the mean J_jump of the successful episodes (`row_summary`)."""
     summaries = [row_summary(r) for r in results]
     if chains:
         depths = " | ".join(f"depth {d}" for d in range(1, 6))
-        lines = [f"| method | k | {depths} | avg. length [95% CI] | {_COST_HEADER}", "|" + "---|" * 13]
+        lines = [f"| method | k | {depths} | avg. length [95% CI] | {_COST_HEADER}", "|" + "---|" * 14]
         for r, s in zip(results, summaries):
             depth = np.array(r.depth)
             rates = [f"{np.mean(depth >= d):.0%}" for d in range(1, 6)]
@@ -510,7 +539,7 @@ def table(results: list[MethodResult], *, chains: bool = False) -> str:
             lines.append(f"| {r.name} | {r.delay} | " + " | ".join(rates) + f" | {mean:.2f} [{low:.2f}, {high:.2f}] | "
                          + _shared_columns(s))  # fmt: skip
         return "\n".join(lines + _error_notes(results))
-    lines = [f"| method | k | episodes | SR (95% CI) | {_COST_HEADER}", "|" + "---|" * 9]
+    lines = [f"| method | k | episodes | SR (95% CI) | {_COST_HEADER}", "|" + "---|" * 10]
     for r, s in zip(results, summaries):
         low, high = s["success_ci95"]
         lines.append(
@@ -787,6 +816,27 @@ def _candidate_counts(text: str) -> tuple[int, ...]:
     return counts
 
 
+def _ik_overrides(text: str) -> tuple[tuple[str, object], ...]:
+    """--ik: comma-separated NAME=VALUE fields of IKConfig (numbers as numbers, "none" as None);
+    an argparse type."""
+    import argparse
+
+    overrides = []
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE[,NAME=VALUE...]")
+        value = value.strip()
+        try:
+            parsed: object = None if value.lower() == "none" else float(value)
+        except ValueError:
+            parsed = value
+        if isinstance(parsed, float) and parsed.is_integer() and "." not in value and "e" not in value.lower():
+            parsed = int(parsed)
+        overrides.append((name.strip(), parsed))
+    return tuple(overrides)
+
+
 def main(argv: list[str] | None = None) -> None:
     import argparse
     import json
@@ -809,13 +859,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", default=10, type=positive_int, help="episodes per row (default 10)")
     parser.add_argument("--seeds", default="dev", choices=("dev", "test"),
                         help="the episode set (default dev, for choices; test for what is reported)")
+    parser.add_argument("--ik", action="append", type=_ik_overrides, default=None,
+                        help="IK fields NAME=VALUE[,...] for the policy rows, e.g. seed=command,stream_acceleration=0.5; "
+                             "repeat for more rows ('seed=setpoint' is the Panda's default)")
     parser.add_argument("--expert", action="store_true", help="add the scripted expert's row (the upper bound)")
     parser.add_argument("--workers", default=1, type=positive_int, help="processes that run the episodes (default 1)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     args = parser.parse_args(argv)
     suffix = "" if args.merge == "replace" else f", {args.merge}"
-    methods = [Method(f"{b.name}{suffix}" + (f", best-of-{n}" if n > 1 else ""), b, args.merge, best_of=n)
-               for b in args.bundle for n in args.best_of]  # fmt: skip
+    variants = args.ik or [()]
+    methods = [Method(f"{b.name}{suffix}" + (f", best-of-{n}" if n > 1 else "")
+                      + ("".join(f", {k}={v}" for k, v in ik) if len(variants) > 1 else ""),
+                      b, args.merge, best_of=n, ik=ik)
+               for b in args.bundle for n in args.best_of for ik in variants]  # fmt: skip
+    for method in methods:  # bad overrides stop here, not in a worker
+        try:
+            method.ik_config(args.robot)
+        except IKConfigError as exc:
+            parser.error(str(exc))
     methods += [expert_method()] if args.expert else []
     single_threaded()
     settings = [Setting(m, args.delay) for m in methods]

@@ -28,7 +28,9 @@ The QP of one iteration is assembled from the mink tasks' weighted residuals and
 limit's rows, over the arm dofs only (the fingers are held: their columns are dropped), with the
 waypoint box as bounds on the displacement dq (lower - q <= dq <= upper - q, so the waypoint's
 iterations together stay in the box). Its variable is the displacement, so limits are evaluated
-with dt = 1 s (mink's `CollisionAvoidanceLimit` divides its bound by dt). mink's `VelocityLimit`
+with dt = 1 s (mink's `CollisionAvoidanceLimit` divides its bound by dt). With
+`IKConfig.stream_acceleration` the box of the arm joints is also held within c a_max T^2 of
+the previous step, so that the stream of targets stays one the servo can follow. mink's `VelocityLimit`
 is not used: it caps each iteration at v_max dt, not the waypoint. daqp is called directly (it
 takes the box as simple bounds); osqp through qpsolvers.
 """
@@ -36,6 +38,7 @@ takes the box as simple bounds); osqp through qpsolvers.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Literal
@@ -76,6 +79,16 @@ _SOLVER_OPTIONS: dict[str, dict] = {
 # ---------------------------------------------------------------------------------- config
 
 
+@functools.lru_cache(maxsize=8)
+def _difference_rows(horizon: int) -> np.ndarray:
+    """(2 (H - 1), H): the first differences x_h - x_{h-1}, then the second differences
+    x_h - 2 x_{h-1} + x_{h-2} (for h = 1: x_1 - 2 x_0), of a path x (H,), h = 1..H-1."""
+    first = np.eye(horizon)[1:] - np.eye(horizon, k=-1)[1:]
+    second = first - np.eye(horizon, k=-1)[1:]
+    second[1:] += np.eye(horizon, k=-2)[2:]
+    return np.ascontiguousarray(np.vstack([first, second]))
+
+
 @dataclass(frozen=True)
 class IKConfig:
     """Parameters of `ChunkIK` (units: m, rad; costs are mink task costs).
@@ -114,6 +127,18 @@ class IKConfig:
             binds (a velocity kink in the stream, which time synchronization spreads over every
             joint), and a box about a lagging setpoint refuses the chunk's continuation of the
             stream.
+        stream_acceleration: with seed "command", a bound on how fast the stream of targets
+            may change its velocity, as a fraction c of a_max T^2 per arm joint: consecutive steps
+            (the first against the step u_{r+k-1} - u_{r+k-2} that reached the seed, the
+            mapper's `previous`) differ by at most c a_max T^2. The servo's Ruckig trajectory
+            reaches each target with the stream velocity (u_j - u_{j-1}) / T; from a tracked
+            state (at u_{j-1}, with its stream velocity, at zero acceleration) it can meet the
+            next target within one period T at |a| <= a_max only while the velocity changes by
+            at most (sqrt(5) - 1) / 2 a_max T (bang-bang, jerk neglected), so c <= 0.6 keeps
+            the setpoint within a fraction of a step of the commands. Where the position limits
+            leave no step in that range (the stream heads into a limit faster than it can
+            brake), the joint takes the step of its waypoint box closest to it. None (default):
+            each step is bounded by v_max T alone.
     """
 
     solver: str = "daqp"
@@ -136,6 +161,7 @@ class IKConfig:
     collision_gain: float = 0.5
     reach: float = 1.0
     seed: Literal["setpoint", "command"] = "setpoint"
+    stream_acceleration: float | None = None
 
     def __post_init__(self):
         if self.solver not in _SOLVER_OPTIONS:
@@ -158,6 +184,14 @@ class IKConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and (value > 0 if name in positive else value >= 0)):
                 raise IKConfigError(f"{name} must be finite and {'> 0' if name in positive else '>= 0'}, got {value}")
+        if self.stream_acceleration is not None:
+            if not (np.isfinite(self.stream_acceleration) and self.stream_acceleration > 0):
+                raise IKConfigError(f"stream_acceleration must be finite and > 0, got {self.stream_acceleration}")
+            if self.seed != "command":
+                raise IKConfigError(
+                    "stream_acceleration bounds the stream of commands, so it needs seed = 'command', "
+                    f"got seed = {self.seed!r}"
+                )
         if not 0 < self.collision_gain <= 1:
             raise IKConfigError(f"collision_gain must be in (0, 1], got {self.collision_gain}")
         if not self.detection_distance > self.min_distance + self.collision_margin:
@@ -242,6 +276,11 @@ class ChunkIK:
         self.configuration = mink.Configuration(self.model)
         self._idx = robot.joint_indices(self.model)
         self._step = spec.velocity_max * spec.control_period  # (n,) v_max T
+        # (n,) c a_max T^2, the largest change of step between targets (IKConfig.stream_acceleration)
+        self._step_change = (
+            None if config.stream_acceleration is None
+            else config.stream_acceleration * spec.acceleration_max * spec.control_period**2
+        )  # fmt: skip
         self._arm = np.array([c for arm in self.layout.arms for c in arm.arm_channels], dtype=np.intp)
         self._gripper = np.array([arm.gripper_channel for arm in self.layout.arms], dtype=np.intp)
         self._arm_dofs = self._idx.primary_dof[self._arm]
@@ -331,6 +370,17 @@ class ChunkIK:
         where it is given (None: q). Either is checked as a seed by `solve` and `project`."""
         return q if self.config.seed == "setpoint" or command is None else command
 
+    def handoff_step(self, command: np.ndarray | None, previous: np.ndarray | None) -> np.ndarray | None:
+        """The step (n,) that reached the seed, u_{r+k-1} - u_{r+k-2}, which the first target
+        continues under `IKConfig.stream_acceleration`; None without that bound or where either
+        command is not given (the first target is then bounded by v_max T alone)."""
+        if self._step_change is None or command is None or previous is None:
+            return None
+        step = np.asarray(command, dtype=np.float64) - np.asarray(previous, dtype=np.float64)
+        if step.shape != (self.spec.n,) or not np.isfinite(step).all():
+            raise InvalidSeedError(f"stream step u_{{r+k-1}} - u_{{r+k-2}} must be finite of shape ({self.spec.n},)")
+        return step
+
     def collision_distance(self, q: np.ndarray) -> float:
         """Smallest distance over the checked pairs at channel configuration q (n,), m, capped at
         the detection distance (`mj_geomDistance` on this IK's model, table included)."""
@@ -356,8 +406,10 @@ class ChunkIK:
 
     # ------------------------------------------------------------------------------ mapping
 
-    def solve(self, chunk: np.ndarray, seed: np.ndarray) -> ChunkResult:
+    def solve(self, chunk: np.ndarray, seed: np.ndarray, stream_step: np.ndarray | None = None) -> ChunkResult:
         """Task mode: a task-space chunk (H, d_a) (layout: `self.layout`) -> ChunkResult.
+        `stream_step` (n,): the step that reached the seed (`handoff_step`), which the first
+        target continues under `IKConfig.stream_acceleration`.
 
         Raises:
             NonFiniteInputError: the chunk has NaN or inf entries.
@@ -383,11 +435,12 @@ class ChunkIK:
                 position = row[arm.position]
                 poses.append((position, rotation[h], mink.SE3(wxyz_xyz=np.concatenate([quat, position]))))
             targets.append(_Target(gripper=row[[arm.gripper.start for arm in arms]], poses=poses))
-        return self._map(seed, distance, targets)
+        return self._map(seed, distance, targets, stream_step)
 
-    def project(self, joints: np.ndarray, seed: np.ndarray) -> ChunkResult:
+    def project(self, joints: np.ndarray, seed: np.ndarray, stream_step: np.ndarray | None = None) -> ChunkResult:
         """Joint mode: requested joint targets (H, n) -> ChunkResult, each projected onto the safe
-        set by the same QP (a posture task toward the request, the same limits).
+        set by the same QP (a posture task toward the request, the same limits); `stream_step`
+        as in `solve`.
 
         Raises:
             NonFiniteInputError: the request has NaN or inf entries.
@@ -396,13 +449,15 @@ class ChunkIK:
         """
         joints = self._check_chunk(joints, self.spec.n, "joint-space chunk")
         seed, distance = self._check_seed(seed)
-        return self._map(seed, distance, [_Target(gripper=row[self._gripper], joints=row) for row in joints])
+        targets = [_Target(gripper=row[self._gripper], joints=row) for row in joints]
+        return self._map(seed, distance, targets, stream_step)
 
     def mapper(
         self, space: Literal["task", "joint"] = "task", *, accept_infeasible: bool = False
     ) -> Callable[..., tuple[np.ndarray, bool]]:
-        """The executor's ChunkMapper: (chunk, seed, command=None) -> (targets (H, n), valid),
-        the chunk mapped from `handoff_seed(seed, command)`: seed is q_{r+k}, command u_{r+k-1}.
+        """The executor's ChunkMapper: (chunk, seed, command=None, previous=None) -> (targets
+        (H, n), valid), the chunk mapped from `handoff_seed(seed, command)` continuing
+        `handoff_step(command, previous)`: seed is q_{r+k}, command u_{r+k-1}, previous u_{r+k-2}.
 
         With `accept_infeasible`, a chunk counts as valid even where the IK could not track a
         waypoint within tolerance: its targets satisfy every safety invariant all the same (they
@@ -413,16 +468,18 @@ class ChunkIK:
         method = self.solve if space == "task" else self.project
 
         def map_chunk(
-            chunk: np.ndarray, seed: np.ndarray, command: np.ndarray | None = None
+            chunk: np.ndarray, seed: np.ndarray, command: np.ndarray | None = None, previous: np.ndarray | None = None
         ) -> tuple[np.ndarray, bool]:
-            result = method(chunk, self.handoff_seed(seed, command))
+            result = method(chunk, self.handoff_seed(seed, command), self.handoff_step(command, previous))
             return result.targets, result.valid or accept_infeasible
 
         return map_chunk
 
-    # ------------------------------------------------------------------------------ waypoints
+    # ------------------------------------------------------------------------------ mapping a chunk
 
-    def _map(self, seed: np.ndarray, distance: float, targets: list[_Target]) -> ChunkResult:
+    def _map(
+        self, seed: np.ndarray, distance: float, targets: list[_Target], stream_step: np.ndarray | None
+    ) -> ChunkResult:
         joints = np.empty((len(targets), self.spec.n))
         reports = []
         previous = seed
@@ -431,7 +488,85 @@ class ChunkIK:
             previous, distance, report = self._waypoint(previous, distance, target)
             joints[h] = previous
             reports.append(report)
+        if self._step_change is not None:
+            return self._stream_bounded(seed, stream_step, joints, targets, reports)
         return ChunkResult(targets=joints, reports=tuple(reports))
+
+    # ------------------------------------------------------------------------------ stream bound
+
+    def _stream_bounded(
+        self,
+        seed: np.ndarray,
+        stream_step: np.ndarray | None,
+        joints: np.ndarray,
+        targets: list[_Target],
+        reports: list[SafetyReport],
+    ) -> ChunkResult:
+        """The chunk's joint path (H, n) held to `IKConfig.stream_acceleration`: each arm joint
+        whose path changes its step by more than c a_max T^2 is replaced by the closest path
+        (least squares over the chunk) that does not, within v_max T per step and the position
+        limits, continuing the stream step (`stream_step`, None: the first target is free in
+        step change). Seeing the whole chunk, the path brakes before a waypoint it must stop
+        at instead of overshooting it. A moved waypoint is verified and reported again
+        (`Clamp.STREAM`); if one comes closer than the minimum distance, or a joint's bounded
+        path does not exist (the stream heads into a position limit faster than it can brake),
+        that part keeps the IK's own path."""
+        bounded = joints.copy()
+        for c in self._arm:
+            path = self._bounded_joint_path(c, seed[c], None if stream_step is None else stream_step[c], joints[:, c])
+            if path is not None:
+                bounded[:, c] = path
+        moved = np.flatnonzero(np.any(bounded != joints, axis=1))
+        if moved.size == 0:
+            return ChunkResult(targets=joints, reports=tuple(reports))
+        bounded_reports = list(reports)
+        for h in moved:
+            distance = self.collision_distance(bounded[h])
+            if distance < self.config.min_distance:
+                return ChunkResult(targets=joints, reports=tuple(reports))
+            previous, report = seed if h == 0 else bounded[h - 1], reports[h]
+            bounded_reports[h] = self._report(
+                bounded[h], previous, targets[h], report.iterations, distance, report.flags | Clamp.STREAM
+            )
+        return ChunkResult(targets=bounded, reports=tuple(bounded_reports))
+
+    def _bounded_joint_path(
+        self, channel: int, seed: float, stream_step: float | None, path: np.ndarray
+    ) -> np.ndarray | None:
+        """Channel `channel`'s path (H,) replaced by the closest one within the stream bound (a
+        small QP: minimize ||x - path||^2 subject to |x_h - x_{h-1}| <= v_max T,
+        |x_h - 2 x_{h-1} + x_{h-2}| <= c a_max T^2, the position limits; x_{-1} = seed,
+        x_{-2} = seed - stream_step); None when `path` already keeps the bound or no such path
+        exists."""
+        change, step = self._step_change[channel], self._step[channel]
+        steps = np.diff(path, prepend=seed)
+        changes = np.diff(steps, prepend=steps[0] if stream_step is None else stream_step)
+        if np.all(np.abs(changes) <= change * (1 + 1e-9)):
+            return None
+        horizon = len(path)
+        lower = np.full(horizon, self.spec.position_min[channel])
+        upper = np.full(horizon, self.spec.position_max[channel])
+        lower[0], upper[0] = max(lower[0], seed - step), min(upper[0], seed + step)
+        if stream_step is not None:
+            lower[0], upper[0] = max(lower[0], seed + stream_step - change), min(upper[0], seed + stream_step + change)
+        if lower[0] > upper[0]:
+            return None
+        rows = _difference_rows(horizon)
+        m = horizon - 1
+        row_upper = np.concatenate([np.full(m, step), np.full(m, change)])
+        row_lower = -row_upper.copy()
+        if m:  # x_1 - 2 x_0 + seed: the seed moves to the bounds
+            row_upper[m] -= seed
+            row_lower[m] -= seed
+        x, _, exitflag, _ = daqp.solve(
+            np.eye(horizon), -path, rows, np.concatenate([upper, row_upper]), np.concatenate([lower, row_lower]),
+            np.zeros(horizon + 2 * m, dtype=np.intc),
+        )  # fmt: skip
+        if exitflag <= 0 or not np.isfinite(x).all():
+            return None
+        return np.clip(x, lower, upper)
+
+    # ------------------------------------------------------------------------------ waypoints
 
     def _waypoint(self, previous: np.ndarray, previous_distance: float, target: _Target):
         """One waypoint from the previous target (n,), whose kinematics `self.configuration`

@@ -220,6 +220,9 @@ class Clamp(enum.IntFlag):
     HOLD = enum.auto()
     #: The QP solver returned no solution (the waypoint holds).
     SOLVER_FAILURE = enum.auto()
+    #: The stream bound (IKConfig.stream_acceleration) moved the waypoint's arm target off the IK's
+    #: own path (the report is the moved target's).
+    STREAM = enum.auto()
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ class CheckedJointTargets:
     def __init__(self, robot):
         self.spec = robot.spec
 
-    def __call__(self, chunk, seed, command):
+    def __call__(self, chunk, seed, command, previous):
         if not np.all(np.isfinite(chunk)):
             raise ValueError("non-finite chunk")
         inside = np.all((chunk >= self.spec.position_min) & (chunk <= self.spec.position_max))
@@ -77,6 +77,38 @@ def test_the_rollout_sees_the_commands_that_then_execute(panda):
         executed = np.array(log.commands[request.cycle : request.cycle + request.delay])
         np.testing.assert_array_equal(request.outgoing, executed)
         assert request.history.shape == (request.cycle, panda.spec.n)
+
+
+class RecordingMapper(CheckedJointTargets):
+    """CheckedJointTargets that records what it was called with."""
+
+    def __init__(self, robot):
+        super().__init__(robot)
+        self.calls = []
+
+    def __call__(self, chunk, seed, command, previous):
+        self.calls.append((seed.copy(), command.copy(), previous.copy()))
+        return super().__call__(chunk, seed, command, previous)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_the_mapper_gets_the_last_two_commands_and_the_lag_is_recorded(panda, k):
+    """The mapper receives u_{r+k-1} and u_{r+k-2} (the step the stream continues); each handoff
+    records how far the servo's setpoint lagged u_{r+k-1}, ||q_{r+k} - u_{r+k-1}||_W^2."""
+    servo = MujocoServo(panda)
+    servo.reset(panda.spec.home)
+    mapper = RecordingMapper(panda)
+    setpoints = []
+    executor = AsyncExecutor(servo, SineSource(panda, "handoff"), mapper, FixedDelay(k), 8,
+                             on_cycle=lambda cycle: setpoints.append(servo.state.q.copy()))  # fmt: skip
+    log = executor.run(40)
+    assert len(mapper.calls) == len(log.handoffs) == 5
+    w = panda.spec.channel_scales
+    for (seed, command, previous), handoff in zip(mapper.calls, log.handoffs):
+        np.testing.assert_array_equal(command, handoff.last)
+        np.testing.assert_array_equal(previous, handoff.before_last)
+        lag = setpoints[handoff.cycle - 1] - handoff.last
+        assert handoff.lag == pytest.approx(float(np.sum(w * lag**2)), rel=1e-12, abs=1e-15)
 
 
 def test_a_failing_source_keeps_the_outgoing_chunk_then_holds(panda):

@@ -15,6 +15,7 @@ import robots
 from controllers.errors import ControllerError
 from controllers.ik import ChunkIK, IKConfig
 from controllers.safety import Clamp, IKConfigError, InvalidChunkError, InvalidSeedError, NonFiniteInputError
+from controllers.timing import JointTiming, ServoState
 from controllers.task_space import (
     rotation_angle,
     rotation_from_6d,
@@ -370,3 +371,99 @@ def test_the_panda_maps_from_the_setpoint_whatever_the_command(iks, panda):
     np.testing.assert_array_equal(with_command[0], without[0])
     np.testing.assert_array_equal(with_command[0], ik.solve(chunk, seed).targets)
     assert with_command[1] == without[1]
+
+
+# ---------------------------------------------------------------------------------- stream bound
+
+
+def _servo_lag(robot, seed, targets):
+    """Largest lag of the servo's setpoint behind the targets (H, n) over the arm joints, in steps
+    v_max T, the targets executed one per control cycle by JointTiming from rest at `seed`."""
+    spec = robot.spec
+    timing, step = JointTiming(spec), spec.velocity_max * spec.control_period
+    arm = [c for a in task_space_layout(spec).arms for c in a.arm_channels]
+    state, lag = ServoState.at_rest(seed), 0.0
+    for target in targets:
+        state = timing.step(state, target)
+        lag = max(lag, float((np.abs(state.q - target)[arm] / step[arm]).max()))
+    return lag
+
+
+def test_a_chunk_5_cm_off_leaves_the_servo_behind_unless_the_stream_is_bounded(panda):
+    """From rest, a chunk whose waypoints all lie 5 cm off the seed's pose: the IK's targets jump
+    to full speed at once and the servo's setpoint falls more than a step behind them; with the
+    stream bound the setpoint stays within a fraction of a step of every target."""
+    spec = panda.spec
+    seed = spec.home.copy()
+    chunk = np.repeat(task_space_chunk(panda, seed[None]), 16, axis=0)
+    chunk[:, 0] += 0.05
+    free = ChunkIK(panda, IKConfig(seed="command"))
+    bounded = ChunkIK(panda, IKConfig(seed="command", stream_acceleration=0.5))
+    assert bounded.handoff_step(seed, seed) is not None and free.handoff_step(seed, seed) is None
+    unbounded_targets = free.solve(chunk, seed).targets
+    bounded_result = bounded.solve(chunk, seed, bounded.handoff_step(seed, seed))
+    assert _servo_lag(panda, seed, unbounded_targets) > 1.0
+    assert _servo_lag(panda, seed, bounded_result.targets) < 0.5
+    final = bounded_result.reports[-1]  # the bounded stream still gets there within the chunk
+    assert final.feasible and final.position_residual < 1e-4
+
+
+def test_stream_bound_holds_every_step_change_and_the_first_continues_the_stream(panda):
+    spec = panda.spec
+    c = 0.5
+    ik = ChunkIK(panda, IKConfig(seed="command", stream_acceleration=c))
+    arm = list(task_space_layout(spec).arms[0].arm_channels)
+    bound = c * spec.acceleration_max * spec.control_period**2
+    rng = np.random.default_rng(7)
+    for chunk, seed, walk in reachable_chunks(ik, rng, 4, speed=0.9):
+        previous = seed - rng.uniform(-0.5, 0.5, spec.n) * spec.velocity_max * spec.control_period
+        mapper_targets, _ = ik.mapper("task", accept_infeasible=True)(chunk, walk[0], seed, previous)
+        targets = ik.solve(chunk, seed, seed - previous).targets
+        np.testing.assert_array_equal(mapper_targets, targets)  # the mapper maps from the command
+        steps = np.diff(np.vstack([previous, seed, targets]), axis=0)
+        change = np.abs(np.diff(steps, axis=0))[:, arm]
+        assert np.all(change <= bound[arm] * (1 + 1e-9) + 1e-12)
+        assert np.all(np.abs(steps[1:]) <= spec.velocity_max * spec.control_period * (1 + 1e-9))
+
+
+def test_stream_bound_keeps_the_ik_path_where_no_bounded_path_exists(panda):
+    """A stream heading into joint 4's upper limit faster than the bound lets it brake: no path
+    keeps both, so that joint keeps the IK's own path (inside the limits), not flagged."""
+    spec = panda.spec
+    bounded = ChunkIK(panda, IKConfig(seed="command", stream_acceleration=0.5))
+    free = ChunkIK(panda, IKConfig(seed="command"))
+    seed = spec.home.copy()
+    j = 3
+    seed[j] = spec.position_max[j] - 0.01
+    step = np.zeros(spec.n)
+    step[j] = 0.9 * spec.velocity_max[j] * spec.control_period
+    chunk = np.repeat(task_space_chunk(panda, seed[None]), 4, axis=0)
+    result = bounded.solve(chunk, seed, step)
+    np.testing.assert_array_equal(result.targets, free.solve(chunk, seed).targets)
+    assert np.all(result.targets[:, j] <= spec.position_max[j])
+    assert not any(report.flags & Clamp.STREAM for report in result.reports)
+
+
+def test_stream_bound_leaves_a_chunk_that_keeps_it_bit_for_bit(panda):
+    """A slow reachable chunk already keeps the bound: the same targets and reports as without."""
+    bounded = ChunkIK(panda, IKConfig(seed="command", stream_acceleration=0.5))
+    free = ChunkIK(panda, IKConfig(seed="command"))
+    rng = np.random.default_rng(11)
+    for chunk, seed, walk in reachable_chunks(free, rng, 3, speed=0.02):
+        with_bound = bounded.solve(chunk, seed, np.zeros(panda.spec.n))
+        without = free.solve(chunk, seed)
+        np.testing.assert_array_equal(with_bound.targets, without.targets)
+        assert with_bound.reports == without.reports
+
+
+def test_stream_bound_config_and_step_errors(panda):
+    with pytest.raises(IKConfigError, match="seed = 'command'"):
+        IKConfig(stream_acceleration=0.5)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(IKConfigError, match="stream_acceleration"):
+            IKConfig(seed="command", stream_acceleration=bad)
+    ik = ChunkIK(panda, IKConfig(seed="command", stream_acceleration=0.5))
+    home = panda.spec.home
+    assert ik.handoff_step(home, None) is None and ik.handoff_step(None, home) is None
+    with pytest.raises(InvalidSeedError, match="stream step"):
+        ik.handoff_step(home, np.full(panda.spec.n, np.nan))

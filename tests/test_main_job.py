@@ -101,6 +101,7 @@ def _result(name="m", scale=1.0, success=((True,), (False,))):
         name, "random", success=[list(s) for s in success], depth=[int(s[0]) for s in success],
         jump=[float(np.mean(j)) for j in jumps], trend=[1e-4, 1e-4], handoff_jump=jumps,
         handoff_trend=[np.array([1e-4, 1e-4]), np.array([1e-4])], seam=[np.array([1.0, 3.0]), np.array([np.nan])],
+        handoff_lag=[np.array([0.0, 2e-3]), np.array([0.07])],
     )  # fmt: skip
 
 
@@ -109,13 +110,13 @@ def test_tables():
     text = table([r])
     header = text.splitlines()[0]
     for column in ("SR (95% CI)", "J_jump (rad²) [95% CI]", "J_trend (rad²) [95% CI]", "seam ratio mean (median)",
-                   "J_jump > 0.05", "J_jump, successes"):  # fmt: skip
+                   "J_jump > 0.05", "setpoint lag (rad²), mean (> 0.05)", "J_jump, successes"):  # fmt: skip
         assert f"| {column} |" in header
     # J_jump per handoff (0.001 + 0.003 + 0.08) / 3; bootstrap over the two episodes: 2e-3 to 8e-2;
     # seam ratio 2 (median 2) over the handoffs where it is defined; 1 of 3 handoffs above 0.05;
-    # the successful episode's J_jump 2e-3
+    # setpoint lag (0 + 0.002 + 0.07) / 3 = 2.4e-2, one above 0.05; the successful episode's J_jump 2e-3
     assert "| m | random | 2 | 50% (9%-91%) | 2.80e-02 [2.0e-03, 8.0e-02] | 1.00e-04 [1.0e-04, 1.0e-04] | " \
-           "2.00 (2.00) | 33.3% (1/3) | 2.00e-03 |" in text  # fmt: skip
+           "2.00 (2.00) | 33.3% (1/3) | 2.4e-02 (1) | 2.00e-03 |" in text  # fmt: skip
     chains = table([r], chains=True)
     assert "| m | random | 50% | 0% | 0% | 0% | 0% | 0.50 [0.00, 1.00] | 2.80e-02" in chains
     assert "raised" not in text
@@ -290,3 +291,25 @@ def test_a_caption_writes_its_lines_in_their_bands_and_borders_a_handoff():
     ring = _ring(marked, top, 480, 360, BORDER)
     assert (ring == HANDOFF_COLOR).all() and (marked[top + BORDER : top + 360 - BORDER, BORDER:-BORDER] == 90).all()
     assert not (base == HANDOFF_COLOR).all(axis=2).any() and (marked[top + 360 :] == HANDOFF_COLOR).all(axis=2).any()
+
+
+def test_ik_overrides_make_rows_and_bad_ones_stop_the_command_line(tmp_path, capsys):
+    from bicpo_wbc import evaluate
+    from bicpo_wbc.runtime.source import policy_ik_config
+    from controllers.safety import IKConfigError
+
+    assert evaluate._ik_overrides("seed=command,stream_acceleration=0.5") == (
+        ("seed", "command"), ("stream_acceleration", 0.5))  # fmt: skip
+    assert evaluate._ik_overrides("iterations=6") == (("iterations", 6),)
+    assert evaluate._ik_overrides("stream_acceleration=none") == (("stream_acceleration", None),)
+    method = evaluate.Method("m", tmp_path, ik=(("seed", "command"), ("stream_acceleration", 0.5)))
+    config = method.ik_config("panda")
+    assert (config.seed, config.stream_acceleration) == ("command", 0.5)
+    assert config.position_tolerance == policy_ik_config("panda").position_tolerance  # the policy's own, overridden
+    with pytest.raises(IKConfigError, match="no IKConfig field"):
+        evaluate.Method("m", tmp_path, ik=(("speed", 1),)).ik_config("panda")
+    with pytest.raises(evaluate.EvaluationError, match="own IK configuration"):
+        evaluate.Method("e", None, kind="expert", ik=(("seed", "command"),))
+    with pytest.raises(SystemExit):  # the Panda maps from the setpoint: the stream bound needs the command seed
+        evaluate.main(["--bundle", str(tmp_path), "--ik", "stream_acceleration=0.5"])
+    assert "needs seed = 'command'" in capsys.readouterr().err

@@ -77,6 +77,9 @@ def test_handoff_features_are_the_rolled_state_and_its_delta(panda):
     np.testing.assert_array_equal(handoff.handoff.command, commands[-1])
     np.testing.assert_allclose(handoff.ee_poses, panda.fk(handoff.handoff.q))
     assert np.all(handoff.delta[:7] > 0)  # it moved along the commands
+    np.testing.assert_array_equal(handoff.before_last, commands[-2])
+    one = rollout.roll(state, commands[:1])  # k = 1: the command before u_r is the request's own
+    np.testing.assert_array_equal(one.before_last, state.command)
 
 
 def test_batched_rollout_equals_single_rollouts(aloha):

@@ -6,9 +6,10 @@ mapped to joint targets from the rolled handoff state, takes over at cycle r + k
 
     cycle r:      request; U = the next k queued commands (held last command if fewer)
                   handoff = rollout(h_r, U)                                     eq:roll_step
-                  chunk = source(request); targets = mapper(chunk, q_{r+k}, u_{r+k-1})
+                  chunk = source(request); targets = mapper(chunk, q_{r+k}, u_{r+k-1}, u_{r+k-2})
     cycles r..r+k-1: the servo executes U
     cycle r + k:  the targets replace the queue; record (u_{r+k-2}, u_{r+k-1}, a_0), J_jump, J_trend
+                  and the setpoint's lag behind u_{r+k-1}
 
 Chunk alignment is explicit: a source whose chunks start at the request cycle ("request") has its
 first k entries skipped at the handoff (naive asynchronous execution); a source that generates for
@@ -77,10 +78,13 @@ class ChunkSource(Protocol):
 class ChunkMapper(Protocol):
     """Maps a chunk to joint targets from the handoff; the safety layer."""
 
-    def __call__(self, chunk: np.ndarray, seed: np.ndarray, command: np.ndarray) -> tuple[np.ndarray, bool]:
+    def __call__(
+        self, chunk: np.ndarray, seed: np.ndarray, command: np.ndarray, previous: np.ndarray
+    ) -> tuple[np.ndarray, bool]:
         """Joint targets (H, n) and whether the chunk is valid (every waypoint feasible), from the
         rolled handoff setpoint q_{r+k} (`seed`, n) or the last outgoing command u_{r+k-1}
-        (`command`, n), which the mapper chooses (`ChunkIK.handoff_seed`)."""
+        (`command`, n), which the mapper chooses (`ChunkIK.handoff_seed`); `previous` (n,) is
+        u_{r+k-2}, so that the targets can continue the stream's step (`ChunkIK.handoff_step`)."""
 
 
 class DelaySchedule(Protocol):
@@ -128,6 +132,9 @@ class HandoffRecord:
         before_last, last: (n,) u_{r+k-2} and u_{r+k-1}, the last two executed commands.
         first: (n,) a_0, the first command of the new chunk.
         jump, trend: J_jump and J_trend with the robot's channel scales.
+        lag: ||q_{r+k} - u_{r+k-1}||_W^2, how far the servo's setpoint at the handoff lags the
+            last command (rad^2, the same W): J_jump reads the commands, this reads the robot,
+            so a stream of commands that runs away from the servo shows here.
     """
 
     cycle: int
@@ -138,6 +145,7 @@ class HandoffRecord:
     first: np.ndarray
     jump: float
     trend: float
+    lag: float
 
 
 @dataclass(frozen=True)
@@ -383,7 +391,8 @@ class AsyncExecutor:
             return None
         try:
             handoff = pending.request.handoff.handoff
-            targets, valid = self.mapper(chunk[skip:], handoff.q, handoff.command)
+            before_last = pending.request.handoff.before_last
+            targets, valid = self.mapper(chunk[skip:], handoff.q, handoff.command, before_last)
         except ValueError as exc:
             log.events.append(ExecutorEvent(cycle, "invalid_chunk", f"{type(exc).__name__}: {exc}"))
             return None
@@ -404,6 +413,7 @@ class AsyncExecutor:
         first: np.ndarray,
     ) -> None:
         costs = continuation_costs(first, np.stack([before_last, last]), self._scales)
+        lag = self.servo.state.q - last  # the setpoint at the handoff cycle, before a_0 executes
         log.add_handoff(
             HandoffRecord(
                 cycle=cycle,
@@ -414,6 +424,7 @@ class AsyncExecutor:
                 first=np.asarray(first).copy(),
                 jump=float(costs.jump),
                 trend=float(costs.trend),
+                lag=float(lag @ (self._scales * lag)),
             )
         )
 

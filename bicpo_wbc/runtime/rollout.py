@@ -35,6 +35,8 @@ class HandoffState:
         k: the delay in control cycles.
         request: h_r, the servo state at the request cycle.
         handoff: h_{r+k}, the servo state at the handoff (its `command` is u_{r+k-1}).
+        before_last: (n,) u_{r+k-2}, the command before it (for k = 1 the request's own last
+            command u_{r-1}): the stream reached u_{r+k-1} with the step u_{r+k-1} - u_{r+k-2}.
         delta: (3n,) dh = h_{r+k} - h_r (eq:roll_delta).
         ee_poses: (n_ee, 4, 4) end-effector world poses at the handoff (m).
         ee_velocities: (n_ee, 6) end-effector velocities at the handoff, linear (m/s) then
@@ -44,6 +46,7 @@ class HandoffState:
     k: int
     request: ServoState
     handoff: ServoState
+    before_last: np.ndarray
     delta: np.ndarray
     ee_poses: np.ndarray
     ee_velocities: np.ndarray
@@ -159,6 +162,7 @@ class HandoffRollout:
             k=commands.shape[0],
             request=state,
             handoff=handoff,
+            before_last=commands[-2] if commands.shape[0] >= 2 else state.command,
             delta=handoff.vector() - state.vector(),
             ee_poses=ee_poses,
             ee_velocities=ee_velocities,

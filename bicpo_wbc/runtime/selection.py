@@ -62,12 +62,18 @@ class Selection:
 
 
 def checked_targets(
-    ik: ChunkIK, actions: np.ndarray, seed: np.ndarray, space: str, command: np.ndarray | None = None
+    ik: ChunkIK,
+    actions: np.ndarray,
+    seed: np.ndarray,
+    space: str,
+    command: np.ndarray | None = None,
+    before_last: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """The joint targets (H', n) that ChunkIK maps the de-normalized actions (H', d_a) of the
     layout's action `space` ("task" or "joint") to from the handoff setpoint `seed` (n,) or the
     last outgoing command `command` (n,), as the executor's mapper chooses
-    (`ChunkIK.handoff_seed`), or None when they are invalid (see the module docstring).
+    (`ChunkIK.handoff_seed`), continuing the step from `before_last` (n,) u_{r+k-2} to
+    `command` (`ChunkIK.handoff_step`), or None when they are invalid (see the module docstring).
 
     Raises:
         InvalidSeedError: the chosen seed is not a safe IK seed.
@@ -76,7 +82,7 @@ def checked_targets(
         return None
     solve = ik.solve if space == "task" else ik.project
     try:
-        result = solve(actions, ik.handoff_seed(seed, command))
+        result = solve(actions, ik.handoff_seed(seed, command), ik.handoff_step(command, before_last))
     except InvalidChunkError:  # NonFiniteInputError included; InvalidSeedError is not one
         return None
     unsafe = any(report.flags & Clamp.HOLD for report in result.reports)
@@ -105,7 +111,7 @@ def select_candidate(
     scales = ik.spec.channel_scales
     for j, chunk in enumerate(chunks):
         try:
-            targets = checked_targets(ik, chunk[skip:], handoff.q, space, handoff.command)
+            targets = checked_targets(ik, chunk[skip:], handoff.q, space, handoff.command, request.handoff.before_last)
         except InvalidSeedError:  # an unsafe handoff state: the IK maps no candidate from it
             break
         if targets is None:

@@ -304,8 +304,8 @@ def map_candidate(
     if not np.isfinite(chunk).all():
         return None
     actions = normalizer.unnormalize_actions(chunk.astype(np.float64))[requests.skip(request):]
-    command = requests.outgoing[request, -1]  # u_{r+k-1}
-    return checked_targets(ik, actions, requests.handoff_q[request], requests.action_space, command)
+    before_last, command = requests.outgoing[request]  # u_{r+k-2}, u_{r+k-1}
+    return checked_targets(ik, actions, requests.handoff_q[request], requests.action_space, command, before_last)
 
 
 @dataclass(frozen=True)
