@@ -56,7 +56,7 @@ from bicpo_wbc.runtime.bundle import (
 )
 from bicpo_wbc.runtime.features import PROPRIO_KINDS
 from bicpo_wbc.train.candidates import CandidateConfig
-from bicpo_wbc.train.imitation import ModelSize, train
+from bicpo_wbc.train.imitation import ModelSize, continue_training, train
 from policies.rtc import RTCConfig
 
 #: Preference stages: (reference bundle, its continuity-DPO bundle, its chosen-only SFT bundle).
@@ -85,7 +85,10 @@ ABLATIONS = {
 class Budget:
     """A BICPO-VLA training budget: imitation and warm-up optimizer steps, peak learning rate,
     the warm-up's peak learning rate (None: the same), the proprio features of its layout
-    (`PairLayout.proprio`) and its history dropout (`Pairs.sampler`)."""
+    (`PairLayout.proprio`), its history dropout (`Pairs.sampler`), and `continue_steps` more
+    imitation steps on the same data after the first `steps`, on a fresh cosine schedule
+    peaking at `continue_lr` (`train.imitation.continue_training`; 0: none), before the
+    warm-up."""
 
     steps: int
     warmup_steps: int
@@ -93,6 +96,8 @@ class Budget:
     warmup_lr: float | None = None
     proprio: str = "position_pose"
     history_dropout: float = 0.0
+    continue_steps: int = 0
+    continue_lr: float = 3e-4
 
 
 @dataclass(frozen=True)
@@ -110,6 +115,8 @@ class PipelineConfig:
         host_steps, host_lr: imitation budget of every host (with the main budget's proprio
             features and history dropout); by default BICPO-VLA's own steps and learning rate,
             so that the hosts compete at an equal optimizer budget.
+        host_continue_steps, host_continue_lr: the hosts' further imitation segment, as the main
+            budget's continue_steps and continue_lr.
         batch_size, size: shared by every imitation run.
         dpo_episodes: full-length episodes whose requests each preference stage records, from
             the episode set "preference" (`bicpo_wbc.evaluate.SEED_SETS`, disjoint from dev
@@ -142,6 +149,8 @@ class PipelineConfig:
     hosts: tuple[str, ...] = HOSTS
     host_steps: int = 14000
     host_lr: float = 1e-3
+    host_continue_steps: int = 0
+    host_continue_lr: float = 3e-4
     batch_size: int = 64
     size: ModelSize = ModelSize()
     dpo_episodes: int = 220
@@ -187,24 +196,17 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
     if not (data / "meta" / "info.json").is_file():
         demonstrations(robot, data, config.demonstrations, seed, config.workers, config.instructions_per_scene)
     print(f"demonstrations: {len(load_dataset(data, with_stats=False).episodes)} episodes ({time.perf_counter() - start:.0f} s)")
-    kwargs = dict(seed=seed, batch_size=config.batch_size, size=config.size)
     train_data = corrected_demonstrations(robot, data, out, seed=seed, config=config) if config.corrections else data
     if not _done(bundles / "bicpo-warmup"):
-        budget = config.bicpo
-        written = train("bicpo", robot, train_data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
-                        lr=budget.lr, warmup_lr=budget.warmup_lr, proprio=budget.proprio,
-                        history_dropout=budget.history_dropout,
-                        **kwargs)  # fmt: skip
+        written = bicpo_bundles(robot, train_data, out, seed=seed, config=config)
         shutil.copytree(written["imitation"], bundles / "bicpo-imitation", dirs_exist_ok=True)
         shutil.copytree(written["warmup"], bundles / "bicpo-warmup", dirs_exist_ok=True)
     if "flow-matching" not in config.hosts or not set(config.hosts) <= set(HOSTS):
         raise ValueError(f"hosts {config.hosts}: expected flow-matching and any of {HOSTS}")
     for kind in config.hosts:
         if not _done(bundles / kind):
-            host = train(kind, robot, train_data, out / kind, steps=config.host_steps, lr=config.host_lr,
-                         proprio=config.bicpo.proprio, history_dropout=config.bicpo.history_dropout,
-                         **kwargs)["imitation"]  # fmt: skip
-            shutil.copytree(host, bundles / kind, dirs_exist_ok=True)
+            shutil.copytree(host_bundle(kind, robot, train_data, out, seed=seed, config=config), bundles / kind,
+                            dirs_exist_ok=True)  # fmt: skip
     fm = load_bundle(bundles / "flow-matching", robot=robot)
     save_rtc_bundle(bundles / "rtc", host=bundles / "flow-matching", rtc=RTCConfig(execution_horizon=fm.layout.stride),
                     recipe={"pipeline": _config_json(config), "seed": seed})  # fmt: skip
@@ -218,6 +220,46 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
         ablations(robot, data, out, bundles, seed=seed, config=config)
         print(f"ablations done ({time.perf_counter() - start:.0f} s)")
     return bundles
+
+
+def bicpo_bundles(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> dict[str, Path]:
+    """BICPO-VLA's imitation and warm-up bundles at `config.bicpo` on `data`: imitation in
+    `out/bicpo`; with `continue_steps`, that many more imitation steps and then the warm-up in
+    `out/bicpo-continued` (each part resumes, and a finished one is not trained again). Returns
+    {"imitation": folder, "warmup": folder}."""
+    budget = config.bicpo
+    common = dict(seed=seed, batch_size=config.batch_size, history_dropout=budget.history_dropout)
+    warmup_lr = budget.lr if budget.warmup_lr is None else budget.warmup_lr
+    if not budget.continue_steps:
+        written = train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
+                        lr=budget.lr, warmup_lr=warmup_lr, proprio=budget.proprio, size=config.size, **common)  # fmt: skip
+        return {"imitation": written["imitation"], "warmup": written["warmup"]}
+    continued = out / "bicpo-continued"
+    if not _done(continued / "imitation"):
+        first = train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=0, lr=budget.lr,
+                      proprio=budget.proprio, size=config.size, **common)["imitation"]  # fmt: skip
+        continue_training(first, robot, data, continued, stage="imitation", steps=budget.continue_steps,
+                          lr=budget.continue_lr, **common)  # fmt: skip
+    if not _done(continued / "final"):
+        continue_training(continued / "imitation", robot, data, continued, stage="warmup", steps=budget.warmup_steps,
+                          lr=warmup_lr, trains="continuation", **common)  # fmt: skip
+    return {"imitation": continued / "imitation", "warmup": continued / "final"}
+
+
+def host_bundle(kind: str, robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> Path:
+    """A host's imitation bundle at `config.host_steps` (then `host_continue_steps` more) on
+    `data`, with the main budget's proprio features and history dropout: in `out/<kind>`, or
+    `out/<kind>-continued` after the further segment. Returns its folder."""
+    common = dict(seed=seed, batch_size=config.batch_size, history_dropout=config.bicpo.history_dropout)
+    continued = out / f"{kind}-continued"
+    if config.host_continue_steps and _done(continued / "final"):
+        return continued / "final"
+    host = train(kind, robot, data, out / kind, steps=config.host_steps, lr=config.host_lr, proprio=config.bicpo.proprio,
+                 size=config.size, **common)["imitation"]  # fmt: skip
+    if not config.host_continue_steps:
+        return host
+    return continue_training(host, robot, data, continued, stage="imitation", steps=config.host_continue_steps,
+                             lr=config.host_continue_lr, **common)  # fmt: skip
 
 
 def corrected_demonstrations(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> Path:
@@ -446,8 +488,14 @@ def main(argv: list[str] | None = None) -> None:
                         help="BICPO-VLA warm-up peak learning rate")
     parser.add_argument("--proprio", choices=PROPRIO_KINDS, default=defaults.bicpo.proprio)
     parser.add_argument("--history-dropout", type=fraction, default=defaults.bicpo.history_dropout)
+    parser.add_argument("--continue-steps", type=non_negative_int, default=defaults.bicpo.continue_steps,
+                        help="BICPO-VLA imitation steps after --steps, on a fresh cosine schedule (0: none)")
+    parser.add_argument("--continue-lr", type=positive_float, default=defaults.bicpo.continue_lr,
+                        help="peak learning rate of those steps")
     parser.add_argument("--host-steps", type=positive_int, default=defaults.host_steps)
     parser.add_argument("--host-lr", type=positive_float, default=defaults.host_lr)
+    parser.add_argument("--host-continue-steps", type=non_negative_int, default=defaults.host_continue_steps)
+    parser.add_argument("--host-continue-lr", type=positive_float, default=defaults.host_continue_lr)
     parser.add_argument("--dpo-steps", type=non_negative_int, default=defaults.dpo_steps)
     parser.add_argument("--dpo-lr", type=positive_float, default=defaults.dpo_lr)
     parser.add_argument("--dpo-window", type=positive_int, default=defaults.candidates.energy_window,
@@ -468,8 +516,10 @@ def main(argv: list[str] | None = None) -> None:
         defaults, demonstrations=args.demonstrations, instructions_per_scene=args.instructions_per_scene,
         bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,
                                   warmup_lr=args.warmup_lr, proprio=args.proprio,
-                                  history_dropout=args.history_dropout),
-        host_steps=args.host_steps, host_lr=args.host_lr, dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
+                                  history_dropout=args.history_dropout, continue_steps=args.continue_steps,
+                                  continue_lr=args.continue_lr),
+        host_steps=args.host_steps, host_lr=args.host_lr, host_continue_steps=args.host_continue_steps,
+        host_continue_lr=args.host_continue_lr, dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
         dpo_beta_scale=args.dpo_beta_scale, hosts=tuple(args.hosts),
         candidates=dataclasses.replace(defaults.candidates, energy_window=args.dpo_window),
         corrections=args.corrections, correction_steps=args.correction_steps,
