@@ -861,7 +861,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="the episode set (default dev, for choices; test for what is reported)")
     parser.add_argument("--ik", action="append", type=_ik_overrides, default=None,
                         help="IK fields NAME=VALUE[,...] for the policy rows, e.g. seed=command,stream_acceleration=0.5; "
-                             "repeat for more rows ('seed=setpoint' is the Panda's default)")
+                             "repeat for more rows (seed=setpoint,stream_acceleration=none maps from the setpoint "
+                             "without the policies' stream bound)")
     parser.add_argument("--expert", action="store_true", help="add the scripted expert's row (the upper bound)")
     parser.add_argument("--workers", default=1, type=positive_int, help="processes that run the episodes (default 1)")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")

@@ -310,6 +310,8 @@ def test_ik_overrides_make_rows_and_bad_ones_stop_the_command_line(tmp_path, cap
         evaluate.Method("m", tmp_path, ik=(("speed", 1),)).ik_config("panda")
     with pytest.raises(evaluate.EvaluationError, match="own IK configuration"):
         evaluate.Method("e", None, kind="expert", ik=(("seed", "command"),))
-    with pytest.raises(SystemExit):  # the Panda maps from the setpoint: the stream bound needs the command seed
-        evaluate.main(["--bundle", str(tmp_path), "--ik", "stream_acceleration=0.5"])
+    unbounded = evaluate.Method("m", tmp_path, ik=(("seed", "setpoint"), ("stream_acceleration", None)))
+    assert (unbounded.ik_config("panda").seed, unbounded.ik_config("panda").stream_acceleration) == ("setpoint", None)
+    with pytest.raises(SystemExit):  # the policies' stream bound needs the command seed
+        evaluate.main(["--bundle", str(tmp_path), "--ik", "seed=setpoint"])
     assert "needs seed = 'command'" in capsys.readouterr().err

@@ -132,7 +132,9 @@ def test_an_unsafe_handoff_state_leaves_no_valid_candidate(panda):
     request = _request(panda)
     outside = request.handoff.handoff.q.copy()
     outside[0] = panda.spec.position_max[0] + 0.5
-    handoff = dataclasses.replace(request.handoff, handoff=dataclasses.replace(request.handoff.handoff, q=outside))
+    # the setpoint and the last command both outside the limits: whichever the IK maps from
+    state = dataclasses.replace(request.handoff.handoff, q=outside, command=outside)
+    handoff = dataclasses.replace(request.handoff, handoff=state)
     unsafe = dataclasses.replace(request, handoff=handoff)
     ik = ChunkIK(panda, runtime.policy_ik_config("panda"))
     still = np.repeat(panda.spec.home[None], 8, axis=0)

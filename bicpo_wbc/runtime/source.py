@@ -32,15 +32,22 @@ from robots.model import Robot
 #: this. The safety invariants (limits, velocity bound, collisions) do not depend on them.
 POLICY_POSITION_TOLERANCE = 0.02
 POLICY_ORIENTATION_TOLERANCE = 0.2
+#: `IKConfig.stream_acceleration` for a learned policy's chunks, chosen on the dev seeds
+#: (docs/NOTES.md): a chunk that starts off the commands' pose or reverses their motion is
+#: bent into a stream the servo can follow, mapped from the last command it continues.
+POLICY_STREAM_ACCELERATION = 0.5
 
 
 def policy_ik_config(suite: str) -> IKConfig:
     """The IK configuration that maps a learned policy's chunks in `suite`: the robot's own
-    (`IKConfig.for_robot`) with the policy tracking tolerances."""
+    (`IKConfig.for_robot`) with the policy tracking tolerances, mapped from the last outgoing
+    command (`seed` "command") under the stream bound POLICY_STREAM_ACCELERATION."""
     return IKConfig.for_robot(
         robots.robot_spec(suite),
         position_tolerance=POLICY_POSITION_TOLERANCE,
         orientation_tolerance=POLICY_ORIENTATION_TOLERANCE,
+        seed="command",
+        stream_acceleration=POLICY_STREAM_ACCELERATION,
     )
 
 
