@@ -425,8 +425,9 @@ def preference_data(
     each; missing parts in `workers` processes, torch on one thread each), so that an
     interrupted stage resumes at its missing parts; returns their concatenation in order
     (`join_parts`), the same for any `workers`. The folder records the reference's
-    `bundle_digest`, the robot, seed and candidate settings (PROVENANCE_FILE): resuming under
-    any other raises PreferenceDataError.
+    `bundle_digest`, the robot, seed, candidate settings and the IK configuration that maps the
+    candidates (`policy_ik_config`) (PROVENANCE_FILE): resuming under any other raises
+    PreferenceDataError.
 
     Episode e is the full-length run of the evaluation's episode e of the set "preference"
     plus `seed` (`record_requests`, `bicpo_wbc.evaluate.SEED_SETS`); the candidate noise of the
@@ -436,8 +437,11 @@ def preference_data(
     from bicpo_wbc.train.candidates import PreferencePairs, join_parts
     from bicpo_wbc.train.requests import RequestBuffer
 
+    from bicpo_wbc.runtime.source import policy_ik_config
+
     _claim_work_folder(work, {"robot": robot, "seed": seed, "candidates": dataclasses.asdict(candidates),
-                              "reference": bundle_digest(reference)})  # fmt: skip
+                              "reference": bundle_digest(reference),
+                              "ik": dataclasses.asdict(policy_ik_config(robot))})  # fmt: skip
     folders = [work / f"part-{first:04d}" for first in range(0, episodes, PREFERENCE_PART)]
     missing = [
         _PreferencePart(reference, robot, folder, first, min(PREFERENCE_PART, episodes - first), seed, candidates)

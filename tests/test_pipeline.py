@@ -160,6 +160,12 @@ def test_preference_data_resumes_only_on_parts_of_the_same_reference(tmp_path, m
         pipeline.preference_data(other, "panda", work, **kwargs)
     with pytest.raises(pipeline.PreferenceDataError, match="another candidates, seed"):
         pipeline.preference_data(first, "panda", work, **{**kwargs, "seed": 1, "candidates": CandidateConfig()})
+    from bicpo_wbc.runtime import source
+
+    unbounded = dataclasses.replace(source.policy_ik_config("panda"), seed="setpoint", stream_acceleration=None)
+    monkeypatch.setattr(source, "policy_ik_config", lambda robot: unbounded)  # candidates mapped otherwise
+    with pytest.raises(pipeline.PreferenceDataError, match="another ik"):
+        pipeline.preference_data(first, "panda", work, **kwargs)
     unknown = tmp_path / "unknown"
     (unknown / "part-0000").mkdir(parents=True)
     with pytest.raises(pipeline.PreferenceDataError, match="unknown origin"):
