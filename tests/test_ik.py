@@ -424,6 +424,8 @@ def test_stream_bound_holds_every_step_change_and_the_first_continues_the_stream
         change = np.abs(np.diff(steps, axis=0))[:, arm]
         assert np.all(change <= bound[arm] * (1 + 1e-9) + 1e-12)
         assert np.all(np.abs(steps[1:]) <= spec.velocity_max * spec.control_period * (1 + 1e-9))
+        assert np.all((targets >= spec.position_min) & (targets <= spec.position_max))
+        assert min(ik.collision_distance(t) for t in targets) >= ik.config.min_distance  # moved ones verified
 
 
 def test_stream_bound_keeps_the_ik_path_where_no_bounded_path_exists(panda):
