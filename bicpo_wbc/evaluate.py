@@ -124,11 +124,7 @@ class Method:
         Raises:
             IKConfigError: an override that names no IKConfig field, or a bad value.
         """
-        config = policy_ik_config(robot)
-        unknown = sorted(set(dict(self.ik)) - {f.name for f in dataclasses.fields(config)})
-        if unknown:
-            raise IKConfigError(f"method {self.name!r}: IK overrides name no IKConfig field: {unknown}")
-        return dataclasses.replace(config, **dict(self.ik))
+        return policy_ik_config(robot, **dict(self.ik))
 
 
 def seed_set(name: str) -> int:

@@ -38,17 +38,14 @@ POLICY_ORIENTATION_TOLERANCE = 0.2
 POLICY_STREAM_ACCELERATION = 0.5
 
 
-def policy_ik_config(suite: str) -> IKConfig:
+def policy_ik_config(suite: str, **overrides) -> IKConfig:
     """The IK configuration that maps a learned policy's chunks in `suite`: the robot's own
     (`IKConfig.for_robot`) with the policy tracking tolerances, mapped from the last outgoing
-    command (`seed` "command") under the stream bound POLICY_STREAM_ACCELERATION."""
-    return IKConfig.for_robot(
-        robots.robot_spec(suite),
-        position_tolerance=POLICY_POSITION_TOLERANCE,
-        orientation_tolerance=POLICY_ORIENTATION_TOLERANCE,
-        seed="command",
-        stream_acceleration=POLICY_STREAM_ACCELERATION,
-    )
+    command (`seed` "command") under the stream bound POLICY_STREAM_ACCELERATION; then
+    `overrides` (IKConfigError for a name that is no IKConfig field)."""
+    policy = {"position_tolerance": POLICY_POSITION_TOLERANCE, "orientation_tolerance": POLICY_ORIENTATION_TOLERANCE,
+              "seed": "command", "stream_acceleration": POLICY_STREAM_ACCELERATION}  # fmt: skip
+    return IKConfig.for_robot(robots.robot_spec(suite), **{**policy, **overrides})
 
 
 class PolicySource:
