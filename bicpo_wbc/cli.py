@@ -33,6 +33,20 @@ def fraction(text: str) -> float:
     return value
 
 
+def segments(text: str) -> tuple[tuple[int, float], ...]:
+    """Training segments "STEPS@LR,STEPS@LR,..." (steps >= 1, a finite peak learning rate > 0),
+    or "none" for no segment."""
+    if text.strip().lower() == "none":
+        return ()
+    parsed = []
+    for part in text.split(","):
+        steps, at, lr = part.strip().partition("@")
+        if not at:
+            raise argparse.ArgumentTypeError(f"{part!r}: expected STEPS@LR, e.g. 8000@3e-4")
+        parsed.append((positive_int(steps), positive_float(lr)))
+    return tuple(parsed)
+
+
 def _bounded(text: str, kind: type, *, minimum: float, what: str):
     try:
         value = kind(text)

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 import robots
-from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_int
+from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_int, segments
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
@@ -56,7 +56,7 @@ from bicpo_wbc.runtime.bundle import (
 )
 from bicpo_wbc.runtime.features import PROPRIO_KINDS
 from bicpo_wbc.train.candidates import CandidateConfig
-from bicpo_wbc.train.imitation import ModelSize, continue_training, train
+from bicpo_wbc.train.imitation import TRAINED_SCOPES, ModelSize, continue_training, train
 from policies.rtc import RTCConfig
 
 #: Preference stages: (reference bundle, its continuity-DPO bundle, its chosen-only SFT bundle).
@@ -84,10 +84,11 @@ ABLATIONS = {
 @dataclass(frozen=True)
 class Budget:
     """A BICPO-VLA training budget: imitation and warm-up optimizer steps, peak learning rate,
-    the warm-up's peak learning rate (None: the same), the proprio features of its layout
-    (`PairLayout.proprio`), its history dropout (`Pairs.sampler`), and `continue_steps` more
-    imitation steps on the same data after the first `steps`, on a fresh cosine schedule
-    peaking at `continue_lr` (`train.imitation.continue_training`; 0: none), before the
+    the warm-up's peak learning rate (None: the same) and the parameters it trains
+    (`train.imitation.TRAINED_SCOPES`), the proprio features of its layout
+    (`PairLayout.proprio`), its history dropout (`Pairs.sampler`), and `continued`: further
+    imitation segments on the same data after the first `steps`, each (steps, peak learning
+    rate) on a fresh cosine schedule (`train.imitation.continue_training`), before the
     warm-up."""
 
     steps: int
@@ -96,8 +97,13 @@ class Budget:
     warmup_lr: float | None = None
     proprio: str = "position_pose"
     history_dropout: float = 0.0
-    continue_steps: int = 0
-    continue_lr: float = 3e-4
+    continued: tuple[tuple[int, float], ...] = ()
+    warmup_trains: str = "continuation"
+
+    @property
+    def imitation_steps(self) -> int:
+        """Every imitation step of the budget: `steps` and its continued segments."""
+        return self.steps + sum(steps for steps, _ in self.continued)
 
 
 @dataclass(frozen=True)
@@ -115,8 +121,7 @@ class PipelineConfig:
         host_steps, host_lr: imitation budget of every host (with the main budget's proprio
             features and history dropout); by default BICPO-VLA's own steps and learning rate,
             so that the hosts compete at an equal optimizer budget.
-        host_continue_steps, host_continue_lr: the hosts' further imitation segment, as the main
-            budget's continue_steps and continue_lr.
+        host_continued: the hosts' further imitation segments, as the main budget's `continued`.
         batch_size, size: shared by every imitation run.
         dpo_episodes: full-length episodes whose requests each preference stage records, from
             the episode set "preference" (`bicpo_wbc.evaluate.SEED_SETS`, disjoint from dev
@@ -149,8 +154,7 @@ class PipelineConfig:
     hosts: tuple[str, ...] = HOSTS
     host_steps: int = 14000
     host_lr: float = 1e-3
-    host_continue_steps: int = 0
-    host_continue_lr: float = 3e-4
+    host_continued: tuple[tuple[int, float], ...] = ()
     batch_size: int = 64
     size: ModelSize = ModelSize()
     dpo_episodes: int = 220
@@ -224,42 +228,49 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
 
 def bicpo_bundles(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> dict[str, Path]:
     """BICPO-VLA's imitation and warm-up bundles at `config.bicpo` on `data`: imitation in
-    `out/bicpo`; with `continue_steps`, that many more imitation steps and then the warm-up in
-    `out/bicpo-continued` (each part resumes, and a finished one is not trained again). Returns
-    {"imitation": folder, "warmup": folder}."""
+    `out/bicpo`, its continued segments in `out/bicpo-continued-<j>` (j from 1) and the warm-up
+    from the last of them, in `out/bicpo-warmup` (every part resumes, and a finished one is not
+    trained again). Returns {"imitation": folder, "warmup": folder}."""
     budget = config.bicpo
     common = dict(seed=seed, batch_size=config.batch_size, history_dropout=budget.history_dropout)
     warmup_lr = budget.lr if budget.warmup_lr is None else budget.warmup_lr
-    if not budget.continue_steps:
-        written = train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=budget.warmup_steps,
-                        lr=budget.lr, warmup_lr=warmup_lr, proprio=budget.proprio, size=config.size, **common)  # fmt: skip
-        return {"imitation": written["imitation"], "warmup": written["warmup"]}
-    continued = out / "bicpo-continued"
-    if not _done(continued / "imitation"):
-        first = train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=0, lr=budget.lr,
-                      proprio=budget.proprio, size=config.size, **common)["imitation"]  # fmt: skip
-        continue_training(first, robot, data, continued, stage="imitation", steps=budget.continue_steps,
-                          lr=budget.continue_lr, **common)  # fmt: skip
-    if not _done(continued / "final"):
-        continue_training(continued / "imitation", robot, data, continued, stage="warmup", steps=budget.warmup_steps,
-                          lr=warmup_lr, trains="continuation", **common)  # fmt: skip
-    return {"imitation": continued / "imitation", "warmup": continued / "final"}
+    imitation = out / "bicpo" / "imitation"
+    if not _done(imitation):
+        train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=0, lr=budget.lr,
+              proprio=budget.proprio, size=config.size, **common)  # fmt: skip
+    imitation = _continued(imitation, "bicpo", budget.continued, robot, data, out, common)
+    warmup = out / "bicpo-warmup" / "final"
+    if not _done(warmup):
+        continue_training(imitation, robot, data, out / "bicpo-warmup", stage="warmup", steps=budget.warmup_steps,
+                          lr=warmup_lr, trains=budget.warmup_trains, **common)  # fmt: skip
+    return {"imitation": imitation, "warmup": warmup}
 
 
 def host_bundle(kind: str, robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> Path:
-    """A host's imitation bundle at `config.host_steps` (then `host_continue_steps` more) on
-    `data`, with the main budget's proprio features and history dropout: in `out/<kind>`, or
-    `out/<kind>-continued` after the further segment. Returns its folder."""
+    """A host's imitation bundle at `config.host_steps` on `data` (in `out/<kind>`), then its
+    `host_continued` segments (in `out/<kind>-continued-<j>`, j from 1), with the main budget's
+    proprio features and history dropout; a finished part is not trained again. Returns the
+    last folder."""
     common = dict(seed=seed, batch_size=config.batch_size, history_dropout=config.bicpo.history_dropout)
-    continued = out / f"{kind}-continued"
-    if config.host_continue_steps and _done(continued / "final"):
-        return continued / "final"
-    host = train(kind, robot, data, out / kind, steps=config.host_steps, lr=config.host_lr, proprio=config.bicpo.proprio,
-                 size=config.size, **common)["imitation"]  # fmt: skip
-    if not config.host_continue_steps:
-        return host
-    return continue_training(host, robot, data, continued, stage="imitation", steps=config.host_continue_steps,
-                             lr=config.host_continue_lr, **common)  # fmt: skip
+    host = out / kind / "final"
+    if not _done(host):
+        train(kind, robot, data, out / kind, steps=config.host_steps, lr=config.host_lr, proprio=config.bicpo.proprio,
+              size=config.size, **common)  # fmt: skip
+    return _continued(host, kind, config.host_continued, robot, data, out, common)
+
+
+def _continued(source: Path, kind: str, segments: tuple[tuple[int, float], ...], robot: str, data: Path, out: Path,
+               common: dict) -> Path:  # fmt: skip
+    """`source` trained on by imitation through `segments` ((steps, peak lr) each), segment j
+    in `out/<kind>-continued-<j>`; a finished segment is not trained again. Returns the last
+    bundle (`source` without segments)."""
+    for j, (steps, lr) in enumerate(segments, start=1):
+        folder = out / f"{kind}-continued-{j}"
+        bundle = folder / ("imitation" if kind == "bicpo" else "final")
+        if not _done(bundle):
+            continue_training(source, robot, data, folder, stage="imitation", steps=steps, lr=lr, **common)
+        source = bundle
+    return source
 
 
 def corrected_demonstrations(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> Path:
@@ -492,14 +503,14 @@ def main(argv: list[str] | None = None) -> None:
                         help="BICPO-VLA warm-up peak learning rate")
     parser.add_argument("--proprio", choices=PROPRIO_KINDS, default=defaults.bicpo.proprio)
     parser.add_argument("--history-dropout", type=fraction, default=defaults.bicpo.history_dropout)
-    parser.add_argument("--continue-steps", type=non_negative_int, default=defaults.bicpo.continue_steps,
-                        help="BICPO-VLA imitation steps after --steps, on a fresh cosine schedule (0: none)")
-    parser.add_argument("--continue-lr", type=positive_float, default=defaults.bicpo.continue_lr,
-                        help="peak learning rate of those steps")
+    parser.add_argument("--warmup-trains", choices=TRAINED_SCOPES, default=defaults.bicpo.warmup_trains,
+                        help="what the BICPO-VLA warm-up updates")
+    parser.add_argument("--continued", type=segments, default=defaults.bicpo.continued, metavar="STEPS@LR,...",
+                        help="BICPO-VLA imitation segments after --steps, each on a fresh cosine schedule ('none')")
     parser.add_argument("--host-steps", type=positive_int, default=defaults.host_steps)
     parser.add_argument("--host-lr", type=positive_float, default=defaults.host_lr)
-    parser.add_argument("--host-continue-steps", type=non_negative_int, default=defaults.host_continue_steps)
-    parser.add_argument("--host-continue-lr", type=positive_float, default=defaults.host_continue_lr)
+    parser.add_argument("--host-continued", type=segments, default=defaults.host_continued, metavar="STEPS@LR,...",
+                        help="the hosts' imitation segments after --host-steps ('none')")
     parser.add_argument("--dpo-steps", type=non_negative_int, default=defaults.dpo_steps)
     parser.add_argument("--dpo-lr", type=positive_float, default=defaults.dpo_lr)
     parser.add_argument("--dpo-window", type=positive_int, default=defaults.candidates.energy_window,
@@ -520,10 +531,10 @@ def main(argv: list[str] | None = None) -> None:
         defaults, demonstrations=args.demonstrations, instructions_per_scene=args.instructions_per_scene,
         bicpo=dataclasses.replace(defaults.bicpo, steps=args.steps, warmup_steps=args.warmup_steps, lr=args.lr,
                                   warmup_lr=args.warmup_lr, proprio=args.proprio,
-                                  history_dropout=args.history_dropout, continue_steps=args.continue_steps,
-                                  continue_lr=args.continue_lr),
-        host_steps=args.host_steps, host_lr=args.host_lr, host_continue_steps=args.host_continue_steps,
-        host_continue_lr=args.host_continue_lr, dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
+                                  history_dropout=args.history_dropout, continued=args.continued,
+                                  warmup_trains=args.warmup_trains),
+        host_steps=args.host_steps, host_lr=args.host_lr, host_continued=args.host_continued,
+        dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
         dpo_beta_scale=args.dpo_beta_scale, hosts=tuple(args.hosts),
         candidates=dataclasses.replace(defaults.candidates, energy_window=args.dpo_window),
         corrections=args.corrections, correction_steps=args.correction_steps,

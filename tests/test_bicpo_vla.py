@@ -318,6 +318,9 @@ def test_parameter_groups_are_disjoint_and_name_the_continuation_path():
     assert {id(p) for p in model.history.parameters()} | {id(p) for p in model.prior.parameters()} <= semantic
     frozen_expert = {id(p) for p in model.generator.expert.blocks[0].cross_attn.parameters()}
     assert not frozen_expert & (semantic | continuation)
+    pathway = {id(p) for p in model.handoff_parameters()}
+    assert pathway == {id(p) for p in model.handoff.parameters()} | {id(model.generator.W_g.weight)}
+    assert pathway < continuation
 
 
 def test_input_errors_name_the_problem():

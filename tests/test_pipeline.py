@@ -243,22 +243,25 @@ def test_the_preference_energy_window_reaches_the_candidates_and_so_dpo(tmp_path
     assert seen[1].candidates.candidates == PipelineConfig().candidates.candidates
 
 
-def test_a_continued_budget_trains_imitation_further_before_the_warmup(demos, tmp_path, monkeypatch):
-    """With continue_steps, BICPO-VLA's imitation is trained on in its own folder and the
-    warm-up starts from there; a host gets its further segment the same way; finished parts
-    are not trained again."""
+def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp_path, monkeypatch):
+    """With continued segments, BICPO-VLA's imitation is trained on segment by segment, each in
+    its own folder, and the warm-up (of the budget's scope) starts from the last; a host gets
+    its segments the same way; finished parts are not trained again."""
     calls = []
 
     def fake_train(kind, robot, data, out, **kwargs):
-        calls.append(("train", kind, out.name, kwargs["steps"], kwargs.get("warmup_steps"), kwargs["lr"]))
+        calls.append(("train", kind, out.relative_to(tmp_path).as_posix(), kwargs["steps"], kwargs.get("warmup_steps"),
+                      kwargs["lr"]))  # fmt: skip
         folder = out / ("imitation" if kind == "bicpo" else "final")
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "bundle.json").write_text("{}")
         return {"imitation": folder}
 
     def fake_continue(source, robot, data, out, *, stage, steps, lr, trains="all", **kwargs):
-        calls.append(("continue", source.relative_to(tmp_path).as_posix(), stage, steps, lr, trains))
-        folder = out / ("imitation" if stage == "imitation" and out.name == "bicpo-continued" else "final")
+        calls.append(("continue", source.relative_to(tmp_path).as_posix(), out.relative_to(tmp_path).as_posix(),
+                      stage, steps, lr, trains))  # fmt: skip
+        bicpo_imitation = stage == "imitation" and out.name.startswith("bicpo-")
+        folder = out / ("imitation" if bicpo_imitation else "final")
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "bundle.json").write_text("{}")
         return folder
@@ -266,23 +269,38 @@ def test_a_continued_budget_trains_imitation_further_before_the_warmup(demos, tm
     monkeypatch.setattr(pipeline, "train", fake_train)
     monkeypatch.setattr(pipeline, "continue_training", fake_continue)
     budget = dataclasses.replace(PipelineConfig().bicpo, steps=10, warmup_steps=4, lr=1e-3, warmup_lr=1e-4,
-                                 continue_steps=6, continue_lr=3e-4)  # fmt: skip
-    config = PipelineConfig(bicpo=budget, host_steps=10, host_continue_steps=6, host_continue_lr=2e-4)
+                                 continued=((6, 3e-4), (5, 2e-4)), warmup_trains="handoff")  # fmt: skip
+    assert budget.imitation_steps == 21
+    config = PipelineConfig(bicpo=budget, host_steps=10, host_continued=((6, 2e-4),))
     written = pipeline.bicpo_bundles("panda", demos, tmp_path, seed=0, config=config)
-    assert written == {"imitation": tmp_path / "bicpo-continued" / "imitation",
-                       "warmup": tmp_path / "bicpo-continued" / "final"}  # fmt: skip
+    assert written == {"imitation": tmp_path / "bicpo-continued-2" / "imitation",
+                       "warmup": tmp_path / "bicpo-warmup" / "final"}  # fmt: skip
     host = pipeline.host_bundle("legato", "panda", demos, tmp_path, seed=0, config=config)
-    assert host == tmp_path / "legato-continued" / "final"
+    assert host == tmp_path / "legato-continued-1" / "final"
     assert calls == [
         ("train", "bicpo", "bicpo", 10, 0, 1e-3),  # imitation alone
-        ("continue", "bicpo/imitation", "imitation", 6, 3e-4, "all"),
-        ("continue", "bicpo-continued/imitation", "warmup", 4, 1e-4, "continuation"),
+        ("continue", "bicpo/imitation", "bicpo-continued-1", "imitation", 6, 3e-4, "all"),
+        ("continue", "bicpo-continued-1/imitation", "bicpo-continued-2", "imitation", 5, 2e-4, "all"),
+        ("continue", "bicpo-continued-2/imitation", "bicpo-warmup", "warmup", 4, 1e-4, "handoff"),
         ("train", "legato", "legato", 10, None, config.host_lr),
-        ("continue", "legato/final", "imitation", 6, 2e-4, "all"),
+        ("continue", "legato/final", "legato-continued-1", "imitation", 6, 2e-4, "all"),
     ]
     assert pipeline.bicpo_bundles("panda", demos, tmp_path, seed=0, config=config) == written
     assert pipeline.host_bundle("legato", "panda", demos, tmp_path, seed=0, config=config) == host
-    assert len(calls) == 5  # nothing trained again
+    assert len(calls) == 6  # nothing trained again
     plain = pipeline.host_bundle("flow-matching", "panda", demos, tmp_path, seed=0,
-                                 config=dataclasses.replace(config, host_continue_steps=0))  # fmt: skip
-    assert plain == tmp_path / "flow-matching" / "final" and calls[-1][0] == "train"
+                                 config=dataclasses.replace(config, host_continued=()))  # fmt: skip
+    assert plain == tmp_path / "flow-matching" / "final" and calls[-1][:2] == ("train", "flow-matching")
+
+
+def test_the_segments_flag_parses_steps_at_learning_rates(tmp_path, monkeypatch, capsys):
+    seen = []
+    monkeypatch.setattr(pipeline, "build_all", lambda robot, out, *, seed, config: seen.append(config))
+    pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--continued", "8000@3e-4,16000@3e-4",
+                   "--host-continued", "none", "--warmup-trains", "handoff"])  # fmt: skip
+    assert seen[0].bicpo.continued == ((8000, 3e-4), (16000, 3e-4)) and seen[0].host_continued == ()
+    assert seen[0].bicpo.warmup_trains == "handoff"
+    for bad in ("8000", "8000@0", "0@3e-4", "8000@x"):
+        with pytest.raises(SystemExit) as stop:
+            pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--continued", bad])
+        assert stop.value.code == 2 and "--continued" in capsys.readouterr().err

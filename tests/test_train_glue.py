@@ -397,6 +397,14 @@ def test_continued_training_starts_from_the_bundle_and_keeps_its_normalization(d
     assert changed and changed <= allowed  # the semantic pathway is exactly the source's
     assert all(p.requires_grad for p in after.parameters())
 
+    pathway = continue_training(source, "panda", other.root, tmp_path / "pathway", stage="warmup", steps=2, lr=1e-3,
+                                batch_size=4, progress=False, trains="handoff")  # fmt: skip
+    after = load_bundle(pathway, robot="panda").policy
+    tuned = {id(p) for p in after.handoff_parameters()}
+    changed = {n for (n, p), q in zip(after.named_parameters(), before.policy.parameters()) if not torch.equal(p, q)}
+    assert changed and changed <= {n for n, p in after.named_parameters() if id(p) in tuned}
+    assert any(n.startswith("generator.W_g") for n in changed)  # W_g starts at zero and moves first
+
     with pytest.raises(ValueError, match="stage 'dpo'"):
         continue_training(source, "panda", other.root, tmp_path / "x", stage="dpo", steps=1, lr=1e-3)
     with pytest.raises(ValueError, match="trains 'some'"):

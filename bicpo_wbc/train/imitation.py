@@ -53,8 +53,8 @@ SAMPLING_STEPS = 2
 HOST_KINDS = ("flow-matching", "rtc", "legato", "training-rtc")
 #: Stages a bundle can be continued in (`continue_training`).
 CONTINUED_STAGES = ("imitation", "warmup")
-#: What a warm-up or a continued stage may update (`train`, `continue_training`).
-TRAINED_SCOPES = ("all", "continuation")
+#: What a warm-up or a continued stage may update (`train`, `continue_training`; `trained_parameters`).
+TRAINED_SCOPES = ("all", "continuation", "handoff")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,7 +220,8 @@ def train(
     `lr`; its cosine schedule restarts there) set the warm-up stage's budget, `warmup_trains`
     what it updates (TRAINED_SCOPES: "continuation", the default, keeps the semantic pathway
     that identifies the behavior as imitation left it and trains P_psi, W_g and the expert's
-    attention, MLPs and head to use the rolled handoff; "all" trains every parameter). For every
+    attention, MLPs and head to use the rolled handoff; "handoff" trains P_psi and W_g alone;
+    "all" trains every parameter; `trained_parameters`). For every
     kind, `variant` overrides fields of its config (see make_policy), `proprio` picks the
     proprio features (`PairLayout.proprio`), `history_dropout` the share of training pairs seen
     with their history cut to the request's step (`Pairs.sampler`), and a BICPO-VLA imitation
@@ -266,8 +267,7 @@ def train(
 class _StageFit:
     """One training stage: its name, the view of the pairs it trains on, whether the bundle it
     writes feeds the rolled handoff features, its optimizer steps and peak learning rate, and
-    which parameters it trains ("all", or "continuation": BicpoVLA.continuation_parameters,
-    the semantic pathway frozen)."""
+    which parameters it trains (a TRAINED_SCOPES entry, `trained_parameters`)."""
 
     name: str
     view: Callable[[Pairs], Pairs]
@@ -279,6 +279,23 @@ class _StageFit:
 
 #: Checkpoints a stage writes over its steps; an interrupted stage resumes from the latest.
 STAGE_CHECKPOINTS = 10
+
+
+def trained_parameters(policy, scope: str) -> list:
+    """The parameters a stage of scope `scope` (TRAINED_SCOPES) updates: every one ("all"),
+    BicpoVLA.continuation_parameters ("continuation": P_psi, W_g and the expert's attention,
+    MLPs and head) or BicpoVLA.handoff_parameters ("handoff": P_psi and W_g alone).
+
+    Raises:
+        ValueError: `scope` is not one of TRAINED_SCOPES.
+    """
+    if scope == "all":
+        return list(policy.parameters())
+    if scope == "continuation":
+        return policy.continuation_parameters()
+    if scope == "handoff":
+        return policy.handoff_parameters()
+    raise ValueError(f"trained scope {scope!r}: expected one of {', '.join(TRAINED_SCOPES)}")
 
 
 def latest_checkpoint(directory: Path) -> Path | None:
@@ -309,7 +326,7 @@ def _fit_stage(
         progress=progress,
     )
     train_batches = fit.view(train_pairs).sampler(history_dropout)
-    trainable = policy.continuation_parameters() if fit.trains == "continuation" else list(policy.parameters())
+    trainable = trained_parameters(policy, fit.trains)
     kept = {id(p) for p in trainable}
     flags = [(p, p.requires_grad) for p in policy.parameters()]
     for p, _ in flags:
@@ -353,7 +370,7 @@ def continue_training(
     it, to `out/final`. The learning rate follows a fresh cosine schedule peaking at `lr`.
     `trains` "continuation" updates only BicpoVLA.continuation_parameters (P_psi, W_g and the
     expert's attention, MLPs and head, as DPO does), the semantic pathway that identifies the
-    behavior frozen; "all" updates every parameter. `compiled` compiles the networks
+    behavior frozen; "handoff" only P_psi and W_g; "all" every parameter. `compiled` compiles the networks
     (`compile_networks`).
 
     The source's tokenizer, layout and normalizer are kept, its handoff statistics included, so

@@ -9,6 +9,9 @@ Parameter groups (for the DPO stage):
   memory and prior decoder. Frozen during DPO.
 - continuation_parameters(): P_psi, W_g, and of the expert its blocks' self-attention and MLPs
   and its output head. Updated during DPO.
+- handoff_parameters(): P_psi and W_g alone, the pathway through which the handoff enters the
+  chunk; a narrower scope for the warm-up and DPO that leaves the whole expert as imitation
+  left it.
 - everything else (the expert's input embedding e, W_mu, e_C, e_D, token positions, time and
   behavior conditioning, FiLM layers and cross-attention to Phi_r) is frozen during DPO as well:
   it is how the expert reads the behavior condition, which preference learning must not reopen.
@@ -290,6 +293,11 @@ class BicpoVLA(ChunkPolicy):
         """Encoders, W_l, router, history encoder, memory, prior decoder (frozen during DPO)."""
         modules = (self.visual_tokens, self.language, self.W_l, self.language_norm, self.router)
         modules += (self.history, self.memory, self.prior)
+        return [p for module in modules if module is not None for p in module.parameters()]
+
+    def handoff_parameters(self) -> list[nn.Parameter]:
+        """P_psi and W_g: the handoff pathway (eq:handoff and the W_g g_k term of eq:coarse_stage)."""
+        modules = (self.handoff, self.generator.W_g)
         return [p for module in modules if module is not None for p in module.parameters()]
 
     def continuation_parameters(self) -> list[nn.Parameter]:
