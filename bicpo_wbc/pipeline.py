@@ -56,6 +56,7 @@ from bicpo_wbc.runtime.bundle import (
 )
 from bicpo_wbc.runtime.features import PROPRIO_KINDS
 from bicpo_wbc.train.candidates import CandidateConfig
+from bicpo_wbc.train.dpo import DPO_SCOPES
 from bicpo_wbc.train.imitation import TRAINED_SCOPES, ModelSize, continue_training, train
 from policies.rtc import RTCConfig
 
@@ -146,6 +147,8 @@ class PipelineConfig:
             energy is scored on.
         dpo_beta_scale: every preference stage's beta is this over the mean energy of its pairs
             (`bicpo_wbc.train.dpo`, energy normalization).
+        dpo_trains: what BICPO-VLA's DPO and SFT update (`bicpo_wbc.train.dpo.DPO_SCOPES`); the
+            hosts' stages always train their velocity network.
     """
 
     demonstrations: int = 720
@@ -168,6 +171,7 @@ class PipelineConfig:
     ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4, proprio="position_velocity")
     candidates: CandidateConfig = CandidateConfig(candidates=8, pairs_per_request=3)
     dpo_beta_scale: float = 1.0
+    dpo_trains: str = "continuation"
 
 
 def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int, instructions_per_scene: int = 1) -> Path:
@@ -330,7 +334,8 @@ def preference_stage(
                          bundle.layout, n_objects=MAX_OBJECTS)  # fmt: skip
     energy = float(np.mean(np.concatenate([pairs.preferred_energy, pairs.rejected_energy])))
     beta = config.dpo_beta_scale / max(energy, 1e-6)  # energies at the sampler's own flow times
-    dpo = DPOConfig(steps=config.dpo_steps, lr=config.dpo_lr, seed=seed, beta=beta, progress=False,
+    trains = config.dpo_trains if bundle.kind == "bicpo" else "continuation"  # a host's one scope
+    dpo = DPOConfig(steps=config.dpo_steps, lr=config.dpo_lr, seed=seed, beta=beta, progress=False, trains=trains,
                     handoff_window=config.candidates.energy_window)  # the window the pairs' energies were scored on
     report.update(beta=beta, lambda_plus=support_weight(pairs.confidence, beta), energy_taus=pairs.meta["energy_taus"],
                   energy_window=pairs.meta.get("energy_window"))  # fmt: skip
@@ -515,6 +520,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--dpo-lr", type=positive_float, default=defaults.dpo_lr)
     parser.add_argument("--dpo-window", type=positive_int, default=defaults.candidates.energy_window,
                         help="score the preference energies on this many entries from the handoff (default: the whole chunk)")
+    parser.add_argument("--dpo-trains", choices=DPO_SCOPES, default=defaults.dpo_trains,
+                        help="what BICPO-VLA's DPO and SFT update")
+    parser.add_argument("--rank-unbounded", action="store_true",
+                        help="rank candidates by the IK's targets without its stream bound")
     parser.add_argument("--dpo-beta-scale", type=positive_float, default=defaults.dpo_beta_scale,
                         help="each preference stage's beta over its pairs' mean energy")
     parser.add_argument("--corrections", type=non_negative_int, default=defaults.corrections,
@@ -536,7 +545,9 @@ def main(argv: list[str] | None = None) -> None:
         host_steps=args.host_steps, host_lr=args.host_lr, host_continued=args.host_continued,
         dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
         dpo_beta_scale=args.dpo_beta_scale, hosts=tuple(args.hosts),
-        candidates=dataclasses.replace(defaults.candidates, energy_window=args.dpo_window),
+        candidates=dataclasses.replace(defaults.candidates, energy_window=args.dpo_window,
+                                       rank_unbounded=args.rank_unbounded),
+        dpo_trains=args.dpo_trains,
         corrections=args.corrections, correction_steps=args.correction_steps,
         ablations=not args.no_ablations,
     )  # fmt: skip

@@ -12,6 +12,7 @@ from bicpo_wbc.runtime.costs import continuation_costs
 from bicpo_wbc.runtime.executor import AsyncExecutor, RandomDelay
 from bicpo_wbc.runtime.features import Normalizer, PairLayout
 from bicpo_wbc.runtime.rollout import HandoffRollout
+from bicpo_wbc.runtime.source import policy_ik_config
 from bicpo_wbc.sim import all_tasks, make_scene, scene_observer
 from bicpo_wbc.train.candidates import (
     CandidateConfig,
@@ -272,3 +273,28 @@ def test_candidate_energies_on_the_handoff_window_recompute_and_are_recorded(set
     with pytest.raises(CandidateError, match="handoff windows"):
         PreferencePairs.concatenate([pairs, replace(pairs, meta={**pairs.meta, "energy_window": None})],
                                     [len(requests)] * 2)  # fmt: skip
+
+
+def test_unbounded_ranking_scores_the_ik_path_before_its_stream_bound(setup, panda):
+    """`rank_unbounded` ranks by the first target the IK maps without its stream bound: the
+    stored costs reproduce from that mapping, which differs from the bounded one where the
+    bound bends a candidate toward the command stream."""
+    _, requests, candidates, normalizer = setup
+    bounded_ik = ChunkIK(panda, policy_ik_config("panda"))
+    assert bounded_ik.config.stream_acceleration is not None
+    pairs = rank_candidates(replace(candidates, config=replace(candidates.config, rank_unbounded=True)), requests,
+                            bounded_ik, normalizer)  # fmt: skip
+    assert len(pairs) > 0
+    for p in range(len(pairs)):
+        r = pairs.request[p]
+        targets = map_candidate(bounded_ik, requests, r, pairs.preferred[p], normalizer, bounded=False)
+        total = continuation_costs(targets[0], requests.outgoing[r], panda.spec.channel_scales).total
+        np.testing.assert_allclose(total, pairs.preferred_cost[p], rtol=1e-9)
+    bent = 0
+    for r in range(len(requests)):
+        for j in range(candidates.chunks.shape[1]):
+            free = map_candidate(bounded_ik, requests, r, candidates.chunks[r, j], normalizer, bounded=False)
+            held = map_candidate(bounded_ik, requests, r, candidates.chunks[r, j], normalizer)
+            if free is not None and held is not None and not np.allclose(free, held):
+                bent += 1
+    assert bent > 0

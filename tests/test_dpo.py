@@ -199,6 +199,23 @@ def test_bicpo_dpo_updates_only_the_continuation_parameters(panda_tokenizer):
     assert all(p.requires_grad for p in policy.parameters())  # the flags are restored
 
 
+def test_bicpo_dpo_of_the_handoff_scope_updates_only_p_psi_and_w_g(panda_tokenizer):
+    policy = tiny_policy("bicpo", panda_tokenizer)
+    names = {id(p): name for name, p in policy.named_parameters()}
+    pathway = {names[id(p)] for p in policy.handoff_parameters()}
+    before = _snapshot(policy)
+    requests = random_requests(panda_tokenizer[1].vocab_size)
+    config = DPOConfig(steps=3, batch_size=4, lr=1e-2, progress=False, trains="handoff")
+    train_dpo(policy, random_pairs(requests), requests, replay_pairs(requests), config)
+    changed = _changed(before, policy)
+    assert changed and changed <= pathway and any(name.startswith("generator.W_g.") for name in changed)
+    with pytest.raises(DPOError, match="one DPO scope"):
+        host = tiny_policy("flow-matching", panda_tokenizer)
+        train_dpo(host, random_pairs(requests), requests, replay_pairs(requests), config)
+    with pytest.raises(DPOError, match="trains = 'all'"):
+        DPOConfig(trains="all")
+
+
 @pytest.mark.parametrize("kind", ["flow-matching", "rtc", "legato"])
 def test_host_dpo_updates_only_the_velocity_network(kind, panda_tokenizer):
     policy = tiny_policy(kind, panda_tokenizer)

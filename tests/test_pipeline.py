@@ -106,7 +106,7 @@ def test_the_preference_stage_sets_beta_from_its_pairs_mean_energy(demos, tmp_pa
 
     monkeypatch.setattr(dpo_module, "train_dpo", capture)
     config = PipelineConfig(dpo_episodes=1, dpo_steps=3, candidates=CandidateConfig(margin=1e-6, energy_window=2),
-                            dpo_beta_scale=2.5)  # fmt: skip
+                            dpo_beta_scale=2.5, dpo_trains="handoff")  # fmt: skip
     preference_stage("panda", reference, demos, tmp_path / "work", tmp_path / "dpo", None, seed=0, config=config)
 
     pairs = PreferencePairs.load(tmp_path / "work" / "part-0000" / "pairs")
@@ -117,6 +117,7 @@ def test_the_preference_stage_sets_beta_from_its_pairs_mean_energy(demos, tmp_pa
     assert pairs.meta["energy_taus"] == [1.0, 0.5] and seen[0].taus is None and seen[0].lambda_plus is None
     # beta's energies and DPO's are on the same handoff window
     assert pairs.meta["energy_window"] == 2 and seen[0].handoff_window == 2
+    assert seen[0].trains == "handoff"  # BICPO-VLA's scope from the config
 
 
 @pytest.mark.slow
@@ -241,6 +242,8 @@ def test_the_preference_energy_window_reaches_the_candidates_and_so_dpo(tmp_path
     pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--dpo-window", "2"])
     assert [c.candidates.energy_window for c in seen] == [None, 2]
     assert seen[1].candidates.candidates == PipelineConfig().candidates.candidates
+    pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--rank-unbounded", "--dpo-trains", "handoff"])
+    assert [c.candidates.rank_unbounded for c in seen] == [False, False, True] and seen[2].dpo_trains == "handoff"
 
 
 def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp_path, monkeypatch):

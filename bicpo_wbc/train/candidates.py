@@ -72,6 +72,10 @@ class CandidateConfig:
             margin of 1e-3 rad^2 = (0.032 rad)^2 on one joint, or (0.012 rad)^2 on each of seven.
         lambda_jump, lambda_trend: lambda_0 and lambda_1 of J_cont (eq:preference_cost).
         pairs_per_request: keep at most this many pairs per request, the largest margins first.
+        rank_unbounded: rank by the first target the IK maps without its stream bound
+            (`IKConfig.stream_acceleration` None): the continuation the policy itself proposes,
+            before the safety layer bends it toward the command stream; False: by the target
+            the executor sends.
         batch_size: requests per policy call.
         seed: seeds the candidates' noise and the energy draws.
     """
@@ -85,6 +89,7 @@ class CandidateConfig:
     lambda_jump: float = 1.0
     lambda_trend: float = 1.0
     pairs_per_request: int = 1
+    rank_unbounded: bool = False
     batch_size: int = 32
     seed: int = 0
 
@@ -291,12 +296,15 @@ def load_parts(path: str | Path) -> tuple[RequestBuffer, PreferencePairs]:
 
 
 def map_candidate(
-    ik: ChunkIK, requests: RequestBuffer, request: int, chunk: np.ndarray, normalizer: Normalizer
-) -> np.ndarray | None:
+    ik: ChunkIK, requests: RequestBuffer, request: int, chunk: np.ndarray, normalizer: Normalizer, *,
+    bounded: bool = True,
+) -> np.ndarray | None:  # fmt: skip
     """The joint targets (H - skip, n) of a normalized candidate chunk (H, d_a) for request
     `request`, mapped by ChunkIK from q_{r+k} or u_{r+k-1} (the executor's choice,
-    `ChunkIK.handoff_seed`) after skipping the entries that execute before the handoff; None when the candidate is invalid: non-finite, degenerate, an infeasible waypoint,
-    or unsafe (a waypoint that had to hold its previous target, `Clamp.HOLD`).
+    `ChunkIK.handoff_seed`) after skipping the entries that execute before the handoff, under
+    the IK's stream bound from the outgoing step (`ChunkIK.handoff_step`) or, `bounded` False,
+    without it; None when the candidate is invalid: non-finite, degenerate, an infeasible
+    waypoint, or unsafe (a waypoint that had to hold its previous target, `Clamp.HOLD`).
 
     Raises:
         InvalidSeedError: the request's seed is not a safe one.
@@ -305,7 +313,8 @@ def map_candidate(
         return None
     actions = normalizer.unnormalize_actions(chunk.astype(np.float64))[requests.skip(request):]
     before_last, command = requests.outgoing[request]  # u_{r+k-2}, u_{r+k-1}
-    return checked_targets(ik, actions, requests.handoff_q[request], requests.action_space, command, before_last)
+    return checked_targets(ik, actions, requests.handoff_q[request], requests.action_space, command,
+                           before_last if bounded else None)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -331,7 +340,9 @@ def _request_pairs(
     config, energy = candidates.config, candidates.energies[r]
     N = candidates.chunks.shape[1]
     try:
-        targets = [map_candidate(ik, requests, r, candidates.chunks[r, j], normalizer) for j in range(N)]
+        bounded = not config.rank_unbounded
+        targets = [map_candidate(ik, requests, r, candidates.chunks[r, j], normalizer, bounded=bounded)
+                   for j in range(N)]  # fmt: skip
     except InvalidSeedError:
         dropped["unsafe_seed_requests"] += 1
         return []
@@ -365,8 +376,9 @@ def rank_candidates(
 ) -> PreferencePairs:
     """Preference pairs from sampled candidates (eq:preference_cost; see CandidateConfig).
 
-    Per request: the valid candidates (map_candidate) get J_cont from their first joint target
-    a_0 and the outgoing (u_{r+k-2}, u_{r+k-1}) with the robot's channel scales; each pair of
+    Per request: the valid candidates (map_candidate; without the IK's stream bound under
+    `rank_unbounded`) get J_cont from their first joint target a_0 and the outgoing
+    (u_{r+k-2}, u_{r+k-1}) with the robot's channel scales; each pair of
     valid candidates whose reference energies are within max_energy_gap and whose costs differ by
     more than the margin is a preference, and the pairs_per_request with the largest margins
     are kept. A request whose seed is not a safe IK seed yields none. meta["dropped"] counts

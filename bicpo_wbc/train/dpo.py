@@ -43,7 +43,8 @@ are), and set beta ~ 1 / E_s: beta Delta = 1 where the relative shift is one mea
 
 What is trained (dpo_parameters):
 - BicpoVLA: only P_psi, W_g and the expert's self-attention, MLPs and head
-  (`continuation_parameters()`); the semantic pathway, the rest of the expert (how it reads the
+  (`continuation_parameters()`), or with `DPOConfig.trains = "handoff"` only P_psi and W_g
+  (`handoff_parameters()`, the pathway through which the handoff enters); the semantic pathway, the rest of the expert (how it reads the
   behavior condition), the Haar transform (no parameters) and the reference are frozen. The
   rollout is not part of the policy (its handoff features are recorded inputs).
 - FlowMatchingPolicy, LegatoPolicy, RTCSampler (its host): the velocity network only, with the
@@ -84,6 +85,10 @@ class DPOError(BicpoError, ValueError):
     """A bad DPO configuration, input or run (unknown policy kind, mismatched data, non-finite loss)."""
 
 
+#: BICPO-VLA's scopes of DPO and SFT (`DPOConfig.trains`, `dpo_parameters`).
+DPO_SCOPES = ("continuation", "handoff")
+
+
 @dataclass(frozen=True)
 class DPOConfig:
     """DPO and SFT settings.
@@ -109,6 +114,9 @@ class DPOConfig:
             (`RequestBuffer.handoff_weights`); None: on the whole chunk. The replay loss stays
             the policy's own loss on whole chunks.
         grad_clip: max global gradient norm, or None.
+        trains: BICPO-VLA's trained scope (`dpo_parameters`): "continuation" (P_psi, W_g and
+            the expert's attention, MLPs and head) or "handoff" (P_psi and W_g alone); the hosts
+            have one scope, their velocity network, and refuse "handoff".
         progress: show a tqdm bar.
     """
 
@@ -123,6 +131,7 @@ class DPOConfig:
     taus: tuple[float, ...] | None = None
     handoff_window: int | None = None
     grad_clip: float | None = 1.0
+    trains: str = "continuation"
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -145,19 +154,24 @@ class DPOConfig:
             raise DPOError(f"handoff_window = {self.handoff_window}, expected None or >= 1")
         if self.grad_clip is not None and not self.grad_clip > 0:
             raise DPOError(f"grad_clip = {self.grad_clip}, expected > 0 or None")
+        if self.trains not in DPO_SCOPES:
+            raise DPOError(f"trains = {self.trains!r}, expected one of {', '.join(DPO_SCOPES)}")
 
 
 # ---------------------------------------------------------------------------------- parameters
 
 
-def dpo_parameters(policy: ChunkPolicy) -> list[nn.Parameter]:
-    """The parameters DPO and SFT update (see the module docstring).
+def dpo_parameters(policy: ChunkPolicy, trains: str = "continuation") -> list[nn.Parameter]:
+    """The parameters DPO and SFT update (see the module docstring): BICPO-VLA's
+    continuation_parameters, or with `trains` "handoff" its handoff_parameters (P_psi, W_g).
 
     Raises:
-        DPOError: a policy kind without a defined scope.
+        DPOError: a policy kind without a defined scope, or a host asked for "handoff".
     """
     if isinstance(policy, BicpoVLA):
-        return policy.continuation_parameters()
+        return policy.handoff_parameters() if trains == "handoff" else policy.continuation_parameters()
+    if trains != "continuation":
+        raise DPOError(f"a {type(policy).__name__} has one DPO scope, its velocity network; got trains {trains!r}")
     if isinstance(policy, RTCSampler):
         return list(policy.host.network.parameters())
     if isinstance(policy, (FlowMatchingPolicy, LegatoPolicy)):
@@ -403,7 +417,7 @@ def _fit(
     _check_data(pairs, requests, replay_pairs, config)
     taus = energy_times(policy, pairs, config)
     check_energy_window(pairs, config)
-    parameters = dpo_parameters(policy)
+    parameters = dpo_parameters(policy, config.trains)
     use_replay = replay_pairs is not None and config.lambda_replay > 0
     with _training(policy, parameters):
         optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=0.0)
