@@ -9,7 +9,8 @@ Held-out requests: recorded by running the reference on the episode set "held-ou
 recorded once (`--record-episodes`) and read afterwards. On each request both policies draw M
 chunks from the same M noises (common noise: the candidates' seeds, `noise_seed`), each chunk is
 mapped by ChunkIK from the request's rolled handoff state as the executor maps it
-(`map_candidate`: an invalid chunk is one the executor would drop), and its first joint target
+(`map_candidate`: an invalid chunk is one the executor would drop; `--unbounded`: without the
+IK's stream bound, as a stage ranked with `CandidateConfig.rank_unbounded` sees it), and its first joint target
 a_0 is scored against the request's last two outgoing commands:
 
     J_jump, J_trend      eq:preference_cost, rad^2 with the robot's channel scales
@@ -87,10 +88,11 @@ def seam_ratio(jump: float, targets: np.ndarray, scales: np.ndarray) -> float:
 @torch.no_grad()  # not inference_mode: RTC's guidance differentiates through the network
 def score_requests(
     policy: ChunkPolicy, requests: RequestBuffer, ik: ChunkIK, normalizer, *, samples: int = 8, seed: int = 0,
-    batch_size: int = 32,
+    batch_size: int = 32, bounded: bool = True,
 ) -> RequestScores:  # fmt: skip
     """Draw `samples` chunks per request from `policy` (eval mode) with noises seeded
-    noise_seed(seed, r, j), map them (map_candidate) and score them (see the module docstring);
+    noise_seed(seed, r, j), map them (map_candidate; `bounded` False: without the IK's stream
+    bound, the continuation the policy proposes) and score them (see the module docstring);
     a request whose handoff state is not a safe IK seed has no valid sample."""
     if samples < 1:
         raise OfflineError(f"samples = {samples}, expected >= 1")
@@ -108,7 +110,7 @@ def score_requests(
         for row, r in enumerate(index):
             for j in range(M):
                 try:
-                    targets = map_candidate(ik, requests, int(r), chunks[row, j], normalizer)
+                    targets = map_candidate(ik, requests, int(r), chunks[row, j], normalizer, bounded=bounded)
                 except InvalidSeedError:  # an unsafe handoff state: the IK maps no chunk from it
                     break
                 if targets is None:
@@ -283,6 +285,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="a preference data folder (pairs and requests, or parts of them) for the energies")
     parser.add_argument("--samples", type=positive_int, default=8, help="M chunks per request and policy")
     parser.add_argument("--seed", type=int, default=0, help="seeds the common noise")
+    parser.add_argument("--unbounded", action="store_true",
+                        help="map the chunks without the IK's stream bound (what a stage ranked with rank_unbounded optimizes)")
     parser.add_argument("--out", type=Path, default=None, help="write the comparison as JSON here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -290,8 +294,8 @@ def main(argv: list[str] | None = None) -> None:
     requests = held_out_requests(reference, args.requests, args.record_episodes)
     robot = robots.load_robot(args.robot)
     ik = ChunkIK(robot, policy_ik_config(args.robot))
-    scores = [score_requests(b.policy, requests, ik, b.normalizer, samples=args.samples, seed=args.seed)
-              for b in (reference, policy)]  # fmt: skip
+    scores = [score_requests(b.policy, requests, ik, b.normalizer, samples=args.samples, seed=args.seed,
+                             bounded=not args.unbounded) for b in (reference, policy)]  # fmt: skip
     result = compare_offline(*scores, requests.episode)
     if args.pairs is not None:
         pair_requests, pairs = load_parts(args.pairs)

@@ -92,11 +92,27 @@ def test_a_request_from_an_unsafe_handoff_state_has_no_valid_sample(setup, monke
     policy, requests, ik, normalizer = setup
     mapped = offline.map_candidate
 
-    def unsafe_first(ik, requests, request, chunk, normalizer):
+    def unsafe_first(ik, requests, request, chunk, normalizer, **kwargs):
         if request == 0:
             raise InvalidSeedError("seed brings a checked geom pair too close")
-        return mapped(ik, requests, request, chunk, normalizer)
+        return mapped(ik, requests, request, chunk, normalizer, **kwargs)
 
     monkeypatch.setattr(offline, "map_candidate", unsafe_first)
     scores = score_requests(policy, requests, ik, normalizer, samples=2, seed=0)
     assert not scores.valid[0].any() and scores.valid[1:].all() and np.isnan(scores.jump[0]).all()
+
+
+def test_unbounded_scores_map_without_the_stream_bound(setup, panda):
+    """Under the policies' IK (stream bound on), `bounded=False` scores the IK's own path: at
+    least one a_0 differs from the bounded one, and without a bound configured both agree."""
+    from bicpo_wbc.runtime.source import policy_ik_config
+
+    policy, requests, plain_ik, normalizer = setup
+    ik = ChunkIK(panda, policy_ik_config("panda"))
+    bounded = score_requests(policy, requests, ik, normalizer, samples=3, seed=4)
+    free = score_requests(policy, requests, ik, normalizer, samples=3, seed=4, bounded=False)
+    both = bounded.valid & free.valid
+    assert both.any() and not np.allclose(bounded.jump[both], free.jump[both])
+    plain = score_requests(policy, requests, plain_ik, normalizer, samples=3, seed=4)
+    plain_free = score_requests(policy, requests, plain_ik, normalizer, samples=3, seed=4, bounded=False)
+    np.testing.assert_array_equal(plain.jump, plain_free.jump)
