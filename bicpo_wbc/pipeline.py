@@ -107,10 +107,15 @@ class Budget:
         return self.steps + sum(steps for steps, _ in self.continued)
 
 
+#: The further imitation segments of the main budget and of the hosts, (steps, peak lr) each:
+#: 14000 steps at 1e-3, then 8000 and 16000 at 3e-4, 38000 in all (docs/NOTES.md, "A larger
+#: budget" and "38000 steps for every policy").
+CONTINUED_SEGMENTS = ((8000, 3e-4), (16000, 3e-4))
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
-    """Budgets of the pipeline (the rounds and budgets the shipped Panda bundles started from;
-    how they were grown further is in docs/NOTES.md).
+    """Budgets of the pipeline: the rounds and budgets that built the Panda's policies.
 
     Attributes:
         demonstrations: scripted-expert episodes attempted (failed ones are dropped).
@@ -153,11 +158,12 @@ class PipelineConfig:
 
     demonstrations: int = 720
     instructions_per_scene: int = 3
-    bicpo: Budget = Budget(steps=14000, warmup_steps=1500, lr=1e-3, warmup_lr=1e-4, history_dropout=0.3)
+    bicpo: Budget = Budget(steps=14000, warmup_steps=1500, lr=1e-3, warmup_lr=1e-4, history_dropout=0.3,
+                           continued=CONTINUED_SEGMENTS)  # fmt: skip
     hosts: tuple[str, ...] = HOSTS
     host_steps: int = 14000
     host_lr: float = 1e-3
-    host_continued: tuple[tuple[int, float], ...] = ()
+    host_continued: tuple[tuple[int, float], ...] = CONTINUED_SEGMENTS
     batch_size: int = 64
     size: ModelSize = ModelSize()
     dpo_episodes: int = 220

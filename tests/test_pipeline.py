@@ -232,7 +232,9 @@ def test_the_pipeline_refuses_hosts_without_the_flow_matching_host(tmp_path, cap
         pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--hosts", "legato", "training-rtc"])
     assert stop.value.code == 2 and "flow-matching" in capsys.readouterr().err
     assert pipeline.PipelineConfig().hosts == pipeline.HOSTS and "training-rtc" in pipeline.HOSTS
-    assert pipeline.PipelineConfig().host_steps == pipeline.PipelineConfig().bicpo.steps
+    defaults = pipeline.PipelineConfig()
+    assert defaults.host_steps == defaults.bicpo.steps and defaults.host_continued == defaults.bicpo.continued
+    assert defaults.bicpo.imitation_steps == 38000
 
 
 def test_the_preference_energy_window_reaches_the_candidates_and_so_dpo(tmp_path, monkeypatch):
