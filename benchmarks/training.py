@@ -4,7 +4,9 @@ curves from one seed, and the peak memory of the imitation entry on a dataset of
     python benchmarks/training.py data --out /tmp/demos --episodes 40 [--copies 1] [--cycles 137]
     OMP_NUM_THREADS=1 python benchmarks/training.py throughput --data /tmp/demos --against REV [--compile]
     OMP_NUM_THREADS=1 python benchmarks/training.py curve --data /tmp/demos --against REV --steps 2000 \
-        [--compile] [--parallel]
+        [--compile] [--parallel] [--log-dir DIR]
+    OMP_NUM_THREADS=1 python benchmarks/training.py curve --data /tmp/demos --eager-vs-compiled --steps 2000 \
+        [--parallel] [--log-dir DIR]
     OMP_NUM_THREADS=1 python benchmarks/training.py memory --data /tmp/full [--against REV] --steps 300
 
 `data` records episodes in the Panda scene: the servo executes a smooth joint motion (a random
@@ -26,7 +28,9 @@ and REV must read the dataset that this tree writes). Each measurement runs in i
   inductor's disk cache).
 - curve: the logged training losses (means over 50 steps) of `--steps` steps from one seed, old
   against new, and new against new from another seed (the size of noise); `--compile` trains
-  the new runs compiled, `--parallel` runs the three at once.
+  the new runs compiled, `--parallel` runs the three at once. `--eager-vs-compiled` instead
+  trains this tree eager and compiled from seed 0 (no `--against`), at once with `--parallel`;
+  `--log-dir DIR` makes each run append its records to DIR/<run>/log.jsonl as it goes.
 - memory: peak RSS of `bicpo_wbc.train.imitation.train` (load, normalizer, pairs, split,
   `--steps` imitation steps with validation) in a fresh process.
 """
@@ -194,8 +198,8 @@ def _worker(task: dict) -> dict:
         samples = 64 * task["steps"]
         return {"samples_per_s": samples / (time.perf_counter() - start),
                 "samples_per_cpu_s": samples / (time.process_time() - cpu), "pairs": count, **warmup}  # fmt: skip
-    history = Trainer(policy, sampler, val.batches(64), config(task["steps"], log_every=50,
-                      val_every=task["steps"])).fit()  # fmt: skip
+    history = Trainer(policy, sampler, val.batches(64), config(task["steps"], log_every=50, val_every=task["steps"],
+                      checkpoint_every=task["steps"], out_dir=task.get("log_dir"))).fit()  # fmt: skip
     return {
         "loss": [r["loss"] for r in history if "loss" in r],
         "val_loss": [r["val_loss"] for r in history if "val_loss" in r],
@@ -244,30 +248,41 @@ def throughput(data: Path, against: str, steps: int, rounds: int, compiled: bool
     return {"rates": rates, "warmups": warmups}
 
 
-def curve(data: Path, against: str, steps: int, compiled: bool = False, parallel: bool = False) -> None:
-    """Loss curves of old and new from seed 0 and of new from seed 1 (new compiled with
-    `compiled`), one after another or (`parallel`) at once; prints them side by side."""
+def curve(data: Path, against: str | None, steps: int, compiled: bool = False, parallel: bool = False,
+          log_dir: Path | None = None) -> None:
+    """Loss curves of `--steps` steps, one after another or (`parallel`) at once, printed side by
+    side against the first: with `against`, old and new from seed 0 and new from seed 1 (new
+    compiled with `compiled`); without, this tree eager and compiled from seed 0."""
     from concurrent.futures import ThreadPoolExecutor
 
     with tempfile.TemporaryDirectory() as scratch:
-        trees = _trees(against, Path(scratch))
-        jobs = {"old, seed 0": (trees["old"], 0, False), "new, seed 0": (trees["new"], 0, compiled),
-                "new, seed 1": (trees["new"], 1, compiled)}  # fmt: skip
-        tasks = {label: (tree, {"kind": "curve", "data": str(data), "seed": seed, "steps": steps, "compile": c})
-                 for label, (tree, seed, c) in jobs.items()}  # fmt: skip
+        if against is not None:
+            trees = _trees(against, Path(scratch))
+            jobs = {"old, seed 0": (trees["old"], 0, False), "new, seed 0": (trees["new"], 0, compiled),
+                    "new, seed 1": (trees["new"], 1, compiled)}  # fmt: skip
+        else:
+            jobs = {"eager, seed 0": (REPO, 0, False), "compiled, seed 0": (REPO, 0, True)}
+        tasks = {}
+        for label, (tree, seed, c) in jobs.items():
+            task = {"kind": "curve", "data": str(data), "seed": seed, "steps": steps, "compile": c}
+            if log_dir is not None:
+                task["log_dir"] = str(log_dir / label.replace(", ", "_").replace(" ", "_"))
+            tasks[label] = (tree, task)
         with ThreadPoolExecutor(max_workers=len(tasks) if parallel else 1) as pool:
             futures = {label: pool.submit(run_worker, *args) for label, args in tasks.items()}
             runs = {label: future.result() for label, future in futures.items()}
-    old, new, other = (np.array(runs[k]["loss"]) for k in runs)
-    print(f"loss curves, {steps} steps, logged every 50 ({runs['old, seed 0']['pairs']} pairs, old = {against}"
-          f"{', new compiled' if compiled else ''}):")  # fmt: skip
-    print(f"{'step':>6s} " + " ".join(f"{k:>12s}" for k in runs))
-    for i in list(range(0, len(old), max(1, len(old) // 10))) + [len(old) - 1]:
-        print(f"{50 * (i + 1):6d} " + " ".join(f"{v[i]:12.4f}" for v in (old, new, other)))
-    tail = slice(len(old) // 2, None)
-    print(f"  mean |new - old| (seed 0): {np.abs(new - old).mean():.4f}, last half {np.abs(new - old)[tail].mean():.4f}")
-    print(f"  mean |seed 1 - seed 0| (new): {np.abs(other - new).mean():.4f}, last half "
-          f"{np.abs(other - new)[tail].mean():.4f}")  # fmt: skip
+    losses = {label: np.array(run["loss"]) for label, run in runs.items()}
+    first, reference = next(iter(losses.items()))
+    pairs = next(iter(runs.values()))["pairs"]
+    print(f"loss curves, {steps} steps, logged every 50 ({pairs} pairs"
+          f"{f', old = {against}' if against else ''}{', new compiled' if compiled else ''}):")  # fmt: skip
+    print(f"{'step':>6s} " + " ".join(f"{k:>16s}" for k in runs))
+    for i in list(range(0, len(reference), max(1, len(reference) // 10))) + [len(reference) - 1]:
+        print(f"{50 * (i + 1):6d} " + " ".join(f"{v[i]:16.4f}" for v in losses.values()))
+    tail = slice(len(reference) // 2, None)
+    for label, values in list(losses.items())[1:]:
+        gap = np.abs(values - reference)
+        print(f"  mean |{label} - {first}|: {gap.mean():.4f}, last half {gap[tail].mean():.4f}")
     print("  validation loss at the end: " + ", ".join(f"{k} {runs[k]['val_loss'][-1]:.4f}" for k in runs))
 
 
@@ -291,14 +306,16 @@ def main() -> None:
     for name in ("throughput", "curve", "memory"):
         p = sub.add_parser(name)
         p.add_argument("--data", type=Path, required=True)
-        p.add_argument("--against", required=name != "memory", default=None)
+        p.add_argument("--against", required=name == "throughput", default=None)
         p.add_argument("--steps", type=int, default={"throughput": 30, "curve": 2000, "memory": 300}[name])
         if name == "throughput":
             p.add_argument("--rounds", type=int, default=3)
         if name in ("throughput", "curve"):
             p.add_argument("--compile", action="store_true", help="the new tree's networks compiled as well")
         if name == "curve":
-            p.add_argument("--parallel", action="store_true", help="the three runs at once")
+            p.add_argument("--parallel", action="store_true", help="the runs at once")
+            p.add_argument("--eager-vs-compiled", action="store_true", help="this tree eager against compiled")
+            p.add_argument("--log-dir", type=Path, default=None, help="each run's log.jsonl under DIR/<run>/")
     p = sub.add_parser("_worker")
     p.add_argument("task")
     args = parser.parse_args()
@@ -312,7 +329,9 @@ def main() -> None:
     elif args.command == "throughput":
         throughput(args.data, args.against, args.steps, args.rounds, args.compile)
     elif args.command == "curve":
-        curve(args.data, args.against, args.steps, args.compile, args.parallel)
+        if (args.against is None) != args.eager_vs_compiled:
+            parser.error("curve takes either --against REV or --eager-vs-compiled")
+        curve(args.data, args.against, args.steps, args.compile, args.parallel, args.log_dir)
     else:
         memory(args.data, args.against, args.steps)
 
