@@ -195,22 +195,30 @@ def _widen(
             low = x
         elif x > high:
             high = x
-        # the zeros of the velocity: two roots with jerk, -v0 / a0 without, none otherwise
-        zeros: tuple[float, ...] = ()
+        # the zeros of the velocity strictly inside: two roots with jerk, -v0 / a0 without
         if jerk > _EPS or jerk < -_EPS:
             discriminant = a0 * a0 - 2.0 * jerk * v0
-            if discriminant >= 0.0:
-                root = math.sqrt(discriminant)
-                zeros = ((-a0 + root) / jerk, (-a0 - root) / jerk)
-        elif a0 > _EPS or a0 < -_EPS:
-            zeros = (v0 / -a0,)
-        for zero in zeros:
+            if discriminant < 0.0:
+                continue
+            root = math.sqrt(discriminant)
+            zero = (-a0 + root) / jerk
             if 0.0 < zero < duration:
                 x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
                 if x < low:
                     low = x
                 elif x > high:
                     high = x
+            zero = (-a0 - root) / jerk
+        elif a0 > _EPS or a0 < -_EPS:
+            zero = v0 / -a0
+        else:
+            continue
+        if 0.0 < zero < duration:
+            x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
+            if x < low:
+                low = x
+            elif x > high:
+                high = x
     return low, high, check
 
 

@@ -452,7 +452,7 @@ class JointTiming:
             inside = (low >= q_min) & (high <= q_max)
             if np.logical_and.reduce(inside):
                 return _NONE_CHECKED
-            columns = np.flatnonzero(~inside).tolist()
+            columns = (~inside).nonzero()[0].tolist()
         cycles, dofs = [], []
         selection: list[tuple[Trajectory, list[int]]] = []
         previous = -1
