@@ -129,7 +129,8 @@ def piece_range_bound(
     every operation runs over whole contiguous rows.
 
     Args:
-        positions: (S + 1, m) positions at times 0, h, ..., S h.
+        positions: (S + 1, m) positions at S + 1 increasing times from each stretch's start to
+            its end, no two consecutive ones more than h apart (the pieces may differ in length).
         spread: (m,) h^2 / 8 of each stretch (s^2).
         accel: (m,) bound on |a| over each stretch (`acceleration_bound`).
 

@@ -29,8 +29,8 @@ from robots.spec import POSITION_SLACK, RobotSpec
 
 #: Relative slack on velocity and acceleration bounds for round-off in Ruckig's own output.
 _BOUND_SLACK = 1e-6
-#: Equal pieces of a trajectory that `piece_range_bound` bounds one by one.
-SEGMENTS = 2
+#: Positions per trajectory that `_Samples` takes for `piece_range_bound`.
+SAMPLED_TIMES = 4
 #: `JointTiming._exact_ranges` when no degree of freedom needs the exact range.
 _NONE_CHECKED: tuple[list[int], list[int], list[float], list[float]] = ([], [], [], [])
 #: Ruckig's results for a calculated trajectory.
@@ -96,36 +96,49 @@ class CyclePlan:
 
 class _Samples:
     """What `piece_range_bound` needs of trajectories, gathered one trajectory after another in
-    its layout: the positions at SEGMENTS + 1 equally spaced times from each one's start to its
-    end, its initial acceleration and h^2 / 8 for the time h between samples, one column per
-    degree of freedom.
+    its layout: the positions at SAMPLED_TIMES times from each one's start to its end (`add`),
+    its initial acceleration and h^2 / 8 for the longest time h between two of them, one column
+    per degree of freedom.
 
     Attributes:
         count: the trajectories added.
     """
 
-    __slots__ = ("count", "_rows", "_a0", "_spreads", "_n")
+    __slots__ = ("count", "_rows", "_a0", "_spreads", "_n", "_cycle_end")
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, cycle_end: float):
         self.count = 0
-        self._rows: list[list[float]] = [[] for _ in range(SEGMENTS + 1)]  # q at each time
+        self._rows: list[list[float]] = [[] for _ in range(SAMPLED_TIMES)]  # q at each time
         self._a0: list[float] = []
         self._spreads: list[float] = []
         self._n = n
+        self._cycle_end = cycle_end
 
-    def add(self, start: list[list[float]], trajectory: Trajectory) -> None:
-        """Sample `trajectory`, which starts at `start` [q, v, a] (lists of n)."""
-        duration, rows = trajectory.duration, self._rows
+    def add(self, start: list[list[float]], trajectory: Trajectory, at_cycle_end: list[float]) -> None:
+        """Sample `trajectory`, which starts at `start` [q, v, a] (lists of n) and passes
+        `at_cycle_end` (n) at the end of the control cycle, T: at its start, at two times inside,
+        and at its end D. Inside: at T and halfway from T to D where T lies in the first half
+        (three pieces, the longest max(T, (D - T) / 2)); else at D / 2 and at T where T < D, or D
+        again (halves)."""
+        duration, cycle_end, rows = trajectory.duration, self._cycle_end, self._rows
+        end = trajectory.at_time(duration)[0]
+        if 2.0 * cycle_end < duration:
+            first, second = cycle_end, (cycle_end + duration) * 0.5
+            inner = (at_cycle_end, trajectory.at_time(second)[0])
+        else:
+            first, second = duration * 0.5, min(cycle_end, duration)
+            inner = (trajectory.at_time(first)[0], at_cycle_end if cycle_end < duration else end)
         rows[0] += start[0]
-        for i in range(1, SEGMENTS + 1):
-            rows[i] += trajectory.at_time(duration * (i / SEGMENTS))[0]
+        rows[1] += inner[0]
+        rows[2] += inner[1]
+        rows[3] += end
         self._a0 += start[2]
-        step = duration * (1.0 / SEGMENTS)
+        step = max(first, second - first, duration - second)
         self._spreads += [step * step * 0.125] * self._n
         self.count += 1
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """positions (SEGMENTS + 1, m), a0 (m,), spread (m,) (s^2), m = count n, from one copy
+        """positions (SAMPLED_TIMES, m), a0 (m,), spread (m,) (s^2), m = count n, from one copy
         (read-only)."""
         flat: list[float] = []
         for row in self._rows:
@@ -284,7 +297,7 @@ class JointTiming:
         end = np.array([state.q, state.v, state.a], dtype=np.float64).tolist()
         first = 0
         while first < k:
-            starts, samples, failed = [], _Samples(self.n), False
+            starts, samples, failed = [], _Samples(self.n, self._cycle_end), False
             inp.synchronization = _SYNCHRONIZED
             for i in range(first, k):
                 trajectory = self._scratch[i]
@@ -297,8 +310,9 @@ class JointTiming:
                     failed = True
                     break
                 starts.append(end)
-                samples.add(end, trajectory)
-                end = trajectory.at_time(self._cycle_end)
+                at_cycle_end = trajectory.at_time(self._cycle_end)
+                samples.add(end, trajectory, at_cycle_end[0])
+                end = at_cycle_end
             rejected = self._first_outside(self._exact_ranges(self._scratch[first:], samples), PREFERRED_SLACK)
             if rejected is None and not failed:
                 break
@@ -411,8 +425,8 @@ class JointTiming:
         self, start: list[list[float]], trajectory: Trajectory
     ) -> tuple[list[int], list[int], list[float], list[float]]:
         """`_exact_ranges` of one trajectory from `start` [q, v, a]."""
-        samples = _Samples(self.n)
-        samples.add(start, trajectory)
+        samples = _Samples(self.n, self._cycle_end)
+        samples.add(start, trajectory, trajectory.at_time(self._cycle_end)[0])
         return self._exact_ranges([trajectory], samples)
 
     def _carried_outside(self, start: list[list[float]]) -> np.ndarray:
@@ -432,8 +446,8 @@ class JointTiming:
         """The exact position ranges of the degrees of freedom that could reach a limit within
         the first `samples.count` trajectories.
 
-        `piece_range_bound` decides which could, from each trajectory's positions at SEGMENTS + 1
-        equally spaced times (`samples`); only those get the exact range of their jerk profiles,
+        `piece_range_bound` decides which could, from each trajectory's positions at
+        SAMPLED_TIMES times (`samples`); only those get the exact range of their jerk profiles,
         all in one computation (every degree of freedom of every trajectory when
         `exact_everywhere`).
 

@@ -19,12 +19,13 @@ from ruckig import InputParameter, Ruckig, Synchronization, Trajectory
 from controllers.extrema import (
     A_SLACK,
     acceleration_bound,
+    piece_range_bound,
     position_range_bound,
     position_ranges,
     trajectory_position_range,
     unavoidable_range,
 )
-from controllers.timing import SEGMENTS, JointTiming
+from controllers.timing import JointTiming, _Samples
 
 #: Dense samples per trajectory.
 SAMPLES = 1500
@@ -62,14 +63,14 @@ def _dense(trajectory: Trajectory) -> np.ndarray:
     return np.array([trajectory.at_time(t)[0] for t in np.linspace(0.0, trajectory.duration, SAMPLES)])
 
 
-def _bound(trajectory: Trajectory, a0: np.ndarray, a_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """position_range_bound from SEGMENTS + 1 positions, as JointTiming asks it."""
-    duration = trajectory.duration
-    positions = [trajectory.at_time(duration * (i / SEGMENTS))[0] for i in range(SEGMENTS + 1)]
-    samples = np.array(positions)[None]  # (1, SEGMENTS + 1, n)
-    step = np.array([duration]) * (1.0 / SEGMENTS)
-    low, high = position_range_bound(samples, step, acceleration_bound(a0[None], a_max))
-    return low[0], high[0]
+def _bound(trajectory: Trajectory, spec) -> tuple[np.ndarray, np.ndarray]:
+    """The bound that JointTiming computes for `trajectory` (`_Samples`, `piece_range_bound`),
+    each (n,)."""
+    cycle_end = JointTiming(spec)._cycle_end
+    samples = _Samples(spec.n, cycle_end)
+    samples.add([list(x) for x in trajectory.at_time(0.0)], trajectory, trajectory.at_time(cycle_end)[0])
+    positions, a0, spread = samples.arrays()
+    return piece_range_bound(positions, spread, acceleration_bound(a0, spec.acceleration_max))
 
 
 near_limit_states = dict(
@@ -95,7 +96,7 @@ def test_range_and_bound_against_dense_samples(robot, seed, gap, speed, accel, t
     low, high = trajectory_position_range(trajectory)
     # the exact range contains every sample
     assert np.all(dense >= low - 1e-9) and np.all(dense <= high + 1e-9)
-    bound_low, bound_high = _bound(trajectory, a0, spec.acceleration_max)
+    bound_low, bound_high = _bound(trajectory, spec)
     # the bound contains the exact range (round-off aside) ...
     assert np.all(bound_low <= low + 1e-12) and np.all(high <= bound_high + 1e-12)
     # ... so where it keeps a degree of freedom inside a limit, no sample crosses that limit

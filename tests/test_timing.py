@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controllers.errors import InvalidStateError, InvalidTargetError, TrajectoryError
-from controllers.extrema import acceleration_bound, piece_range_bound, position_range_bound
-from controllers.timing import _SYNCHRONIZED, _UNSYNCHRONIZED, POSITION_SLACK, SEGMENTS, JointTiming, ServoState, _Samples
+from controllers.extrema import acceleration_bound, piece_range_bound
+from controllers.timing import _SYNCHRONIZED, _UNSYNCHRONIZED, POSITION_SLACK, JointTiming, ServoState, _Samples
 from ruckig import RuckigError, Trajectory
 
 
@@ -232,7 +232,8 @@ def test_the_range_bound_changes_no_plan(robot, seed):
 @pytest.mark.parametrize("seed", range(3))
 def test_the_rollout_layout_bounds_what_the_per_trajectory_one_does(robot, seed):
     """The bound that run_checked computes from its column layout (`_Samples`) is the one of
-    `position_range_bound` from each trajectory's own samples, and contains every dense sample."""
+    `piece_range_bound` from each trajectory's own samples (its start, the cycle's end, halfway
+    from there to its end, its end), and contains every dense sample."""
     spec = robot.spec
     timing = JointTiming(spec)
     rng = np.random.default_rng(seed)
@@ -240,19 +241,24 @@ def test_the_rollout_layout_bounds_what_the_per_trajectory_one_does(robot, seed)
         state, targets = _near_limit_stream(spec, rng, 4)
         if isinstance(_outcome(lambda: timing.run_checked(state, targets)), bytes):
             break
-    samples, trajectories, per_trajectory = _Samples(spec.n), [], []
+    cycle_end = timing._cycle_end
+    samples, trajectories, per_trajectory = _Samples(spec.n, cycle_end), [], []
     start, command = [state.q.tolist(), state.v.tolist(), state.a.tolist()], state.command
     for target in targets:
         trajectory = timing.plan(ServoState(*(np.array(x) for x in start), command=command), target).trajectory
         command = target
-        samples.add(start, trajectory)
+        samples.add(start, trajectory, trajectory.at_time(cycle_end)[0])
         duration = trajectory.duration
-        positions = [start[0]] + [trajectory.at_time(duration * i / SEGMENTS)[0] for i in range(1, SEGMENTS + 1)]
+        first = cycle_end if cycle_end < duration else duration / 2
+        times = [first, (first + duration) / 2, duration]
+        positions = [start[0]] + [trajectory.at_time(t)[0] for t in times]
+        longest = max(np.diff([0.0, *times]))
+        assert longest <= duration / 2 + 1e-15  # never looser than two equal pieces
         accel = acceleration_bound(np.array(start[2])[None], spec.acceleration_max)
-        low, high = position_range_bound(np.array(positions)[None], np.array([duration / SEGMENTS]), accel)
-        per_trajectory.append((low[0], high[0]))
+        low, high = piece_range_bound(np.array(positions), np.full(spec.n, longest**2 / 8), accel[0])
+        per_trajectory.append((low, high))
         trajectories.append(trajectory)
-        start = [list(x) for x in trajectory.at_time(timing._cycle_end)]
+        start = [list(x) for x in trajectory.at_time(cycle_end)]
     positions, a0, spread = samples.arrays()
     low, high = piece_range_bound(positions, spread, acceleration_bound(a0, np.tile(spec.acceleration_max, len(targets))))
     low, high = low.reshape(len(targets), spec.n), high.reshape(len(targets), spec.n)
