@@ -14,14 +14,15 @@ difference. A timing check, not a benchmark: it asserts equality, never speed.
 from __future__ import annotations
 
 import argparse
+from functools import partial
 
 import numpy as np
+from rollout import STREAMS, baseline_rollout, request
 
 import robots
 from bicpo_wbc.runtime.rollout import HandoffRollout
 from controllers.errors import TrajectoryError
 from controllers.timing import JointTiming, ServoState
-from rollout import STREAMS, baseline_rollout, request
 
 
 def hard_request(spec, k: int, rng: np.random.Generator) -> tuple[ServoState, np.ndarray]:
@@ -86,9 +87,9 @@ def compare(name: str, against: str, streams: int, k: int) -> dict[str, int]:
             else:
                 state, commands = request(robot, kind, k, rng)
             checks = {
-                "roll": [_outcome(lambda r=r: r.roll(state, commands)) for r in rollouts],
-                "run_checked": [_outcome(lambda t=t: t.run_checked(state, commands)) for t in timings],
-                "plan": [_outcome(lambda t=t: _cycles(t, state, commands)) for t in timings],
+                "roll": [_outcome(partial(r.roll, state, commands)) for r in rollouts],
+                "run_checked": [_outcome(partial(t.run_checked, state, commands)) for t in timings],
+                "plan": [_outcome(partial(_cycles, t, state, commands)) for t in timings],
             }
             for check, (new, old) in checks.items():
                 if new != old:

@@ -114,24 +114,24 @@ class _Samples:
         self._n = n
         self._cycle_end = cycle_end
 
-    def add(self, start: list[list[float]], trajectory: Trajectory, at_cycle_end: list[float]) -> None:
+    def add(self, start: list[list[float]], trajectory: Trajectory, at_cycle_end: list[float] | None) -> None:
         """Sample `trajectory`, which starts at `start` [q, v, a] (lists of n) and passes
-        `at_cycle_end` (n) at the end of the control cycle, T: at its start, at two times inside,
-        and at its end D. Inside: at T and halfway from T to D where T lies in the first half
-        (three pieces, the longest max(T, (D - T) / 2)); else at D / 2 and at T where T < D, or D
-        again (halves)."""
+        `at_cycle_end` (n, or None where the caller has not asked for it) at the end of the
+        control cycle, T: at its start, at two times inside, and at its end D. Inside: at T and
+        halfway from T to D where T lies in the first half and `at_cycle_end` is given (three
+        pieces, the longest max(T, (D - T) / 2)), else twice at D / 2 (halves)."""
         duration, cycle_end, rows = trajectory.duration, self._cycle_end, self._rows
-        end = trajectory.at_time(duration)[0]
-        if 2.0 * cycle_end < duration:
+        if at_cycle_end is not None and 2.0 * cycle_end < duration:
             first, second = cycle_end, (cycle_end + duration) * 0.5
-            inner = (at_cycle_end, trajectory.at_time(second)[0])
+            rows[1] += at_cycle_end
+            rows[2] += trajectory.at_time(second)[0]
         else:
-            first, second = duration * 0.5, min(cycle_end, duration)
-            inner = (trajectory.at_time(first)[0], at_cycle_end if cycle_end < duration else end)
+            first = second = duration * 0.5
+            halfway = trajectory.at_time(first)[0]
+            rows[1] += halfway
+            rows[2] += halfway
         rows[0] += start[0]
-        rows[1] += inner[0]
-        rows[2] += inner[1]
-        rows[3] += end
+        rows[3] += trajectory.at_time(duration)[0]
         self._a0 += start[2]
         step = max(first, second - first, duration - second)
         self._spreads += [step * step * 0.125] * self._n
@@ -426,7 +426,7 @@ class JointTiming:
     ) -> tuple[list[int], list[int], list[float], list[float]]:
         """`_exact_ranges` of one trajectory from `start` [q, v, a]."""
         samples = _Samples(self.n, self._cycle_end)
-        samples.add(start, trajectory, trajectory.at_time(self._cycle_end)[0])
+        samples.add(start, trajectory, None)
         return self._exact_ranges([trajectory], samples)
 
     def _carried_outside(self, start: list[list[float]]) -> np.ndarray:

@@ -63,14 +63,18 @@ def _dense(trajectory: Trajectory) -> np.ndarray:
     return np.array([trajectory.at_time(t)[0] for t in np.linspace(0.0, trajectory.duration, SAMPLES)])
 
 
-def _bound(trajectory: Trajectory, spec) -> tuple[np.ndarray, np.ndarray]:
-    """The bound that JointTiming computes for `trajectory` (`_Samples`, `piece_range_bound`),
-    each (n,)."""
+def _bounds(trajectory: Trajectory, spec) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The bounds (low, high), each (n,), that JointTiming computes for `trajectory` (`_Samples`,
+    `piece_range_bound`): as run_checked samples it (with the position at the cycle's end) and as
+    a single plan does (without)."""
     cycle_end = JointTiming(spec)._cycle_end
-    samples = _Samples(spec.n, cycle_end)
-    samples.add([list(x) for x in trajectory.at_time(0.0)], trajectory, trajectory.at_time(cycle_end)[0])
-    positions, a0, spread = samples.arrays()
-    return piece_range_bound(positions, spread, acceleration_bound(a0, spec.acceleration_max))
+    bounds = []
+    for at_cycle_end in (trajectory.at_time(cycle_end)[0], None):
+        samples = _Samples(spec.n, cycle_end)
+        samples.add([list(x) for x in trajectory.at_time(0.0)], trajectory, at_cycle_end)
+        positions, a0, spread = samples.arrays()
+        bounds.append(piece_range_bound(positions, spread, acceleration_bound(a0, spec.acceleration_max)))
+    return bounds
 
 
 near_limit_states = dict(
@@ -89,21 +93,21 @@ near_limit_states = dict(
 @given(**near_limit_states)
 def test_range_and_bound_against_dense_samples(robot, seed, gap, speed, accel, target_gap, upper, attempt, extreme):
     spec = robot.spec
-    trajectory, (_, _, a0) = _raw_trajectory(
+    trajectory, _ = _raw_trajectory(
         spec, np.random.default_rng(seed), gap, speed, accel, target_gap, upper, attempt, extreme
     )
     dense = _dense(trajectory)
     low, high = trajectory_position_range(trajectory)
     # the exact range contains every sample
     assert np.all(dense >= low - 1e-9) and np.all(dense <= high + 1e-9)
-    bound_low, bound_high = _bound(trajectory, spec)
-    # the bound contains the exact range (round-off aside) ...
-    assert np.all(bound_low <= low + 1e-12) and np.all(high <= bound_high + 1e-12)
-    # ... so where it keeps a degree of freedom inside a limit, no sample crosses that limit
     above = dense > spec.position_max + 1e-12
     below = dense < spec.position_min - 1e-12
-    assert not np.any(above[:, bound_high <= spec.position_max])
-    assert not np.any(below[:, bound_low >= spec.position_min])
+    for bound_low, bound_high in _bounds(trajectory, spec):
+        # the bound contains the exact range (round-off aside) ...
+        assert np.all(bound_low <= low + 1e-12) and np.all(high <= bound_high + 1e-12)
+        # ... so where it keeps a degree of freedom inside a limit, no sample crosses that limit
+        assert not np.any(above[:, bound_high <= spec.position_max])
+        assert not np.any(below[:, bound_low >= spec.position_min])
 
 
 def _phases(profile) -> list[tuple[float, float, float, float, float]]:

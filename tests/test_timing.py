@@ -249,8 +249,9 @@ def test_the_rollout_layout_bounds_what_the_per_trajectory_one_does(robot, seed)
         command = target
         samples.add(start, trajectory, trajectory.at_time(cycle_end)[0])
         duration = trajectory.duration
-        first = cycle_end if cycle_end < duration else duration / 2
-        times = [first, (first + duration) / 2, duration]
+        times = [cycle_end, (cycle_end + duration) / 2, duration]
+        if 2 * cycle_end >= duration:  # halves
+            times = [duration / 2, duration / 2, duration]
         positions = [start[0]] + [trajectory.at_time(t)[0] for t in times]
         longest = max(np.diff([0.0, *times]))
         assert longest <= duration / 2 + 1e-15  # never looser than two equal pieces
