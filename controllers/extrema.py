@@ -129,7 +129,8 @@ def piece_range_bound(
     every operation runs over whole contiguous rows.
 
     Args:
-        positions: (S + 1, m) positions at times 0, h, ..., S h.
+        positions: (S + 1, m) positions at S + 1 increasing times from each stretch's start to
+            its end, no two consecutive ones more than h apart (the pieces may differ in length).
         spread: (m,) h^2 / 8 of each stretch (s^2).
         accel: (m,) bound on |a| over each stretch (`acceleration_bound`).
 
@@ -195,22 +196,30 @@ def _widen(
             low = x
         elif x > high:
             high = x
-        # the zeros of the velocity: two roots with jerk, -v0 / a0 without, none otherwise
-        zeros: tuple[float, ...] = ()
+        # the zeros of the velocity strictly inside: two roots with jerk, -v0 / a0 without
         if jerk > _EPS or jerk < -_EPS:
             discriminant = a0 * a0 - 2.0 * jerk * v0
-            if discriminant >= 0.0:
-                root = math.sqrt(discriminant)
-                zeros = ((-a0 + root) / jerk, (-a0 - root) / jerk)
-        elif a0 > _EPS or a0 < -_EPS:
-            zeros = (v0 / -a0,)
-        for zero in zeros:
+            if discriminant < 0.0:
+                continue
+            root = math.sqrt(discriminant)
+            zero = (-a0 + root) / jerk
             if 0.0 < zero < duration:
                 x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
                 if x < low:
                     low = x
                 elif x > high:
                     high = x
+            zero = (-a0 - root) / jerk
+        elif a0 > _EPS or a0 < -_EPS:
+            zero = v0 / -a0
+        else:
+            continue
+        if 0.0 < zero < duration:
+            x = p0 + zero * (v0 + zero * (half + zero * jerk / 6.0))
+            if x < low:
+                low = x
+            elif x > high:
+                high = x
     return low, high, check
 
 
