@@ -175,9 +175,9 @@ class PipelineConfig:
     correction_steps: int = 3000
     ablations: bool = True
     ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4, proprio="position_velocity")
-    candidates: CandidateConfig = CandidateConfig(candidates=8, pairs_per_request=3)
+    candidates: CandidateConfig = CandidateConfig(candidates=8, pairs_per_request=3, rank_unbounded=True)
     dpo_beta_scale: float = 1.0
-    dpo_trains: str = "continuation"
+    dpo_trains: str = "handoff"
 
 
 def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int, instructions_per_scene: int = 1) -> Path:
@@ -528,8 +528,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="score the preference energies on this many entries from the handoff (default: the whole chunk)")
     parser.add_argument("--dpo-trains", choices=DPO_SCOPES, default=defaults.dpo_trains,
                         help="what BICPO-VLA's DPO and SFT update")
-    parser.add_argument("--rank-unbounded", action="store_true",
-                        help="rank candidates by the IK's targets without its stream bound")
+    parser.add_argument("--ranking", choices=("unbounded", "bounded"),
+                        default="unbounded" if defaults.candidates.rank_unbounded else "bounded",
+                        help="rank candidates by the IK's targets before (unbounded) or after its stream bound")
     parser.add_argument("--dpo-beta-scale", type=positive_float, default=defaults.dpo_beta_scale,
                         help="each preference stage's beta over its pairs' mean energy")
     parser.add_argument("--corrections", type=non_negative_int, default=defaults.corrections,
@@ -552,7 +553,7 @@ def main(argv: list[str] | None = None) -> None:
         dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
         dpo_beta_scale=args.dpo_beta_scale, hosts=tuple(args.hosts),
         candidates=dataclasses.replace(defaults.candidates, energy_window=args.dpo_window,
-                                       rank_unbounded=args.rank_unbounded),
+                                       rank_unbounded=args.ranking == "unbounded"),
         dpo_trains=args.dpo_trains,
         corrections=args.corrections, correction_steps=args.correction_steps,
         ablations=not args.no_ablations,

@@ -244,8 +244,9 @@ def test_the_preference_energy_window_reaches_the_candidates_and_so_dpo(tmp_path
     pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--dpo-window", "2"])
     assert [c.candidates.energy_window for c in seen] == [None, 2]
     assert seen[1].candidates.candidates == PipelineConfig().candidates.candidates
-    pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--rank-unbounded", "--dpo-trains", "handoff"])
-    assert [c.candidates.rank_unbounded for c in seen] == [False, False, True] and seen[2].dpo_trains == "handoff"
+    pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--ranking", "bounded", "--dpo-trains", "continuation"])
+    assert [c.candidates.rank_unbounded for c in seen] == [True, True, False]
+    assert [c.dpo_trains for c in seen] == ["handoff", "handoff", "continuation"]
 
 
 def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp_path, monkeypatch):
