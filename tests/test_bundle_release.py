@@ -189,7 +189,7 @@ def test_every_shipped_bundle_loads(folder):
 def test_the_shipped_preference_reports_live_in_their_bundles():
     assert list(SHIPPED.glob("*/*-dpo.json")) == []
     reports = {f"{p.parent.parent.name}/{p.parent.name}" for p in SHIPPED.glob("*/*/preference.json")}
-    assert {"panda/bicpo", "panda/rtc-dpo", "panda/rtc-sft", "aloha/bicpo", "aloha/flow-matching-dpo"} <= reports
+    assert {"panda/bicpo", "panda/bicpo-sft", "aloha/bicpo", "aloha/flow-matching-dpo"} <= reports
     assert load_bundle(SHIPPED / "panda" / "bicpo", robot="panda").preference_report["reference"] == "bicpo-warmup"
 
 
