@@ -43,7 +43,13 @@ from pathlib import Path
 import numpy as np
 
 import robots
-from bicpo_wbc.cli import fraction, non_negative_int, positive_float, positive_int, segments
+from bicpo_wbc.cli import (
+    fraction,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    segments,
+)
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
@@ -57,7 +63,12 @@ from bicpo_wbc.runtime.bundle import (
 from bicpo_wbc.runtime.features import PROPRIO_KINDS
 from bicpo_wbc.train.candidates import CandidateConfig
 from bicpo_wbc.train.dpo import DPO_SCOPES
-from bicpo_wbc.train.imitation import TRAINED_SCOPES, ModelSize, continue_training, train
+from bicpo_wbc.train.imitation import (
+    TRAINED_SCOPES,
+    ModelSize,
+    continue_training,
+    train,
+)
 from policies.rtc import RTCConfig
 
 #: Preference stages: (reference bundle, its continuity-DPO bundle, its chosen-only SFT bundle).
@@ -456,10 +467,9 @@ def preference_data(
     part starting at episode e is seeded (seed, e).
     """
     from bicpo_wbc.evaluate import single_threaded, worker_context
+    from bicpo_wbc.runtime.source import policy_ik_config
     from bicpo_wbc.train.candidates import PreferencePairs, join_parts
     from bicpo_wbc.train.requests import RequestBuffer
-
-    from bicpo_wbc.runtime.source import policy_ik_config
 
     _claim_work_folder(work, {"robot": robot, "seed": seed, "candidates": dataclasses.asdict(candidates),
                               "reference": bundle_digest(reference),

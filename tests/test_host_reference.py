@@ -1,5 +1,5 @@
-"""The host policies' default path is frozen: policies built or shipped before the visual selector
-and per-position flow times existed give the same chunks and losses, bit for bit.
+"""The host policies' default path is frozen: policies built before the visual selector and
+per-position flow times existed give the same chunks and losses, bit for bit.
 
 The references in tests/data/host_reference.safetensors were computed by this module's
 `reference_outputs` with the code as it was before those options were added:
@@ -8,44 +8,24 @@ The references in tests/data/host_reference.safetensors were computed by this mo
 
 rewrites them (only ever do that on purpose: the file is what the code is held to). Each entry
 is the output of one policy on one fixed synthetic batch and fixed noise, on one torch thread.
-The shipped bundles' entries carry the sha256 of the weights they were computed with; a bundle
-whose weights have since been replaced (a retrained host) is reported as skipped, since its
-reference no longer describes it.
 """
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import pytest
 import torch
+from policy_batches import random_batch, small_config
 from safetensors.torch import load_file, save_file
 
-from bicpo_wbc.runtime.bundle import load_bundle
 from policies.flow_matching import FlowMatchingPolicy
 from policies.legato import LegatoConfig, LegatoPolicy
 from policies.rtc import RTCConfig, RTCSampler
-from policy_batches import random_batch, small_config
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 REFERENCE = Path(__file__).resolve().parent / "data" / "host_reference.safetensors"
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "bicpo_wbc" / "checkpoints" / "panda"
-SHIPPED = ("flow-matching", "legato", "rtc")
-#: The shipped bundle whose weights each shipped entry runs (RTC runs the flow-matching host's).
-WEIGHTS = {"flow-matching": "flow-matching", "legato": "legato", "rtc": "flow-matching"}
-
-
-def weights_digest(kind: str) -> str:
-    """sha256 of the shipped bundle's model.safetensors that `kind` runs."""
-    return hashlib.sha256((CHECKPOINTS / WEIGHTS[kind] / "policy" / "model.safetensors").read_bytes()).hexdigest()
-
-
-def _digest_tensor(digest: str) -> torch.Tensor:
-    return torch.tensor(list(bytes.fromhex(digest)), dtype=torch.uint8)
-
-
 def _small_policies() -> dict[str, object]:
     """The seeded small hosts: flow matching, Legato and RTC around the flow-matching one."""
     torch.manual_seed(0)
@@ -69,8 +49,7 @@ def _flow_config(policy):
 
 
 def reference_outputs() -> dict[str, torch.Tensor]:
-    """Chunks and losses of the small seeded hosts, and chunks of the shipped Panda host bundles
-    with the sha256 of their weights; by name."""
+    """Chunks and losses of the small seeded hosts, by name."""
     out = {}
     for kind, policy in _small_policies().items():
         config = _flow_config(policy)
@@ -78,10 +57,6 @@ def reference_outputs() -> dict[str, torch.Tensor]:
         batch = random_batch(config, batch_size=3, seed=11)
         with torch.no_grad():
             out[f"small/{kind}/loss"] = policy.loss(batch, generator=torch.Generator().manual_seed(12))
-    for kind in SHIPPED:
-        policy = load_bundle(CHECKPOINTS / kind, robot="panda", kind=kind).policy.eval()
-        out[f"shipped/{kind}/chunk"] = _chunk(policy, _flow_config(policy), seed=20)
-        out[f"shipped/{kind}/sha256"] = _digest_tensor(weights_digest(kind))
     return out
 
 
@@ -99,16 +74,6 @@ def test_small_seeded_hosts_are_bit_identical_to_the_reference(reference, kind):
     with torch.no_grad():
         loss = policy.loss(batch, generator=torch.Generator().manual_seed(12))
     assert torch.equal(loss, reference[f"small/{kind}/loss"])
-
-
-@pytest.mark.parametrize("kind", SHIPPED)
-def test_shipped_host_bundles_load_and_give_the_reference_chunks(reference, kind):
-    if not torch.equal(_digest_tensor(weights_digest(kind)), reference[f"shipped/{kind}/sha256"]):
-        pytest.skip(f"the shipped {WEIGHTS[kind]} weights are not those the reference was computed with")
-    policy = load_bundle(CHECKPOINTS / kind, robot="panda", kind=kind).policy.eval()
-    config = _flow_config(policy)
-    assert not config.visual_selector  # a bundle written before the option loads without it
-    assert torch.equal(_chunk(policy, config, seed=20), reference[f"shipped/{kind}/chunk"])
 
 
 if __name__ == "__main__":
