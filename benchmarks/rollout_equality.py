@@ -14,7 +14,9 @@ difference. A timing check, not a benchmark: it asserts equality, never speed.
 from __future__ import annotations
 
 import argparse
+import sys
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 from rollout import STREAMS, baseline_rollout, request
@@ -24,19 +26,8 @@ from bicpo_wbc.runtime.rollout import HandoffRollout
 from controllers.errors import TrajectoryError
 from controllers.timing import JointTiming, ServoState
 
-
-def hard_request(spec, k: int, rng: np.random.Generator) -> tuple[ServoState, np.ndarray]:
-    """A moving state near the limits with any acceleration, and k targets pushed into them."""
-    width = spec.position_max - spec.position_min
-    side = rng.choice([-1.0, 1.0], spec.n)
-    limit = np.where(side > 0, spec.position_max, spec.position_min)
-    q = limit - side * rng.uniform(0.0, 0.06, spec.n) * width
-    v = side * rng.uniform(-0.3, 0.6, spec.n) * spec.velocity_max
-    a = rng.uniform(-1.0, 1.0, spec.n) * spec.acceleration_max * (rng.random() < 0.5)
-    command = np.clip(q + v * spec.control_period, spec.position_min, spec.position_max)
-    steps = side * rng.uniform(-0.6, 0.8, (k, spec.n)) * spec.velocity_max * spec.control_period
-    targets = np.clip(command + np.cumsum(steps, axis=0), spec.position_min, spec.position_max)
-    return ServoState(q=q, v=v, a=a, command=command), targets
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from test_timing import near_limit_stream  # noqa: E402  the tests' near-limit generator, one definition
 
 
 def _outcome(fn) -> tuple[str, bytes | str]:
@@ -83,7 +74,7 @@ def compare(name: str, against: str, streams: int, k: int) -> dict[str, int]:
         refused = 0
         for i in range(streams):
             if kind == "hard":
-                state, commands = hard_request(robot.spec, k, rng)
+                state, commands = near_limit_stream(robot.spec, rng, k)
             else:
                 state, commands = request(robot, kind, k, rng)
             checks = {

@@ -112,11 +112,6 @@ class Budget:
     continued: tuple[tuple[int, float], ...] = ()
     warmup_trains: str = "continuation"
 
-    @property
-    def imitation_steps(self) -> int:
-        """Every imitation step of the budget: `steps` and its continued segments."""
-        return self.steps + sum(steps for steps, _ in self.continued)
-
 
 #: The further imitation segments of the main budget and of the hosts, (steps, peak lr) each:
 #: 14000 steps at 1e-3, then 8000 and 16000 at 3e-4, 38000 in all (docs/NOTES.md, "A larger

@@ -234,7 +234,7 @@ def test_the_pipeline_refuses_hosts_without_the_flow_matching_host(tmp_path, cap
     assert pipeline.PipelineConfig().hosts == pipeline.HOSTS and "training-rtc" in pipeline.HOSTS
     defaults = pipeline.PipelineConfig()
     assert defaults.host_steps == defaults.bicpo.steps and defaults.host_continued == defaults.bicpo.continued
-    assert defaults.bicpo.imitation_steps == 38000
+    assert defaults.bicpo.steps + sum(steps for steps, _ in defaults.bicpo.continued) == 38000
 
 
 def test_the_preference_energy_window_reaches_the_candidates_and_so_dpo(tmp_path, monkeypatch):
@@ -276,7 +276,6 @@ def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp
     monkeypatch.setattr(pipeline, "continue_training", fake_continue)
     budget = dataclasses.replace(PipelineConfig().bicpo, steps=10, warmup_steps=4, lr=1e-3, warmup_lr=1e-4,
                                  continued=((6, 3e-4), (5, 2e-4)), warmup_trains="handoff")  # fmt: skip
-    assert budget.imitation_steps == 21
     config = PipelineConfig(bicpo=budget, host_steps=10, host_continued=((6, 2e-4),))
     written = pipeline.bicpo_bundles("panda", demos, tmp_path, seed=0, config=config)
     assert written == {"imitation": tmp_path / "bicpo-continued-2" / "imitation",

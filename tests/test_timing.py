@@ -174,8 +174,9 @@ def _outcome(fn):
     return state.vector().tobytes()
 
 
-def _near_limit_stream(spec, rng, k):
-    """A moving state near the limits (any acceleration) and k targets pushed into them."""
+def near_limit_stream(spec, rng, k):
+    """A moving state near the limits (any acceleration) and k targets pushed into them (also
+    `benchmarks/rollout_equality.py`'s hard stream)."""
     width = spec.position_max - spec.position_min
     side = rng.choice([-1.0, 1.0], spec.n)
     limit = np.where(side > 0, spec.position_max, spec.position_min)
@@ -208,7 +209,7 @@ def test_the_range_bound_changes_no_plan(robot, seed):
     rng = np.random.default_rng(seed)
     _CountingTiming.replanned = 0
     for _ in range(60):
-        state, targets = _near_limit_stream(spec, rng, int(rng.integers(1, 9)))
+        state, targets = near_limit_stream(spec, rng, int(rng.integers(1, 9)))
 
         def cycle_by_cycle():
             current = state
@@ -238,7 +239,7 @@ def test_the_rollout_layout_bounds_what_the_per_trajectory_one_does(robot, seed)
     timing = JointTiming(spec)
     rng = np.random.default_rng(seed)
     while True:  # a stream that the servo can follow
-        state, targets = _near_limit_stream(spec, rng, 4)
+        state, targets = near_limit_stream(spec, rng, 4)
         if isinstance(_outcome(lambda: timing.run_checked(state, targets)), bytes):
             break
     cycle_end = timing._cycle_end
