@@ -186,6 +186,18 @@ class PipelineConfig:
     dpo_trains: str = "handoff"
 
 
+#: Where a robot's budget departs from `PipelineConfig`'s (the Panda's): field -> value. An ALOHA
+#: episode costs about twice a Panda's to record (20 ms cycles over 14 channels and longer
+#: tasks), so it records two thirds of the demonstrations and a third of the corrections per
+#: round; table 4's ablations are the Panda's alone.
+ROBOT_BUDGETS: dict[str, dict] = {"aloha": {"demonstrations": 480, "corrections": 240, "ablations": False}}
+
+
+def robot_config(robot: str) -> PipelineConfig:
+    """The pipeline's default budgets for `robot` (PipelineConfig with ROBOT_BUDGETS applied)."""
+    return dataclasses.replace(PipelineConfig(), **ROBOT_BUDGETS.get(robot, {}))
+
+
 def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int, instructions_per_scene: int = 1) -> Path:
     """Record `count` scripted-expert episodes (successful ones kept) into `out`: count /
     instructions_per_scene scenes, each demonstrated under that many instructions (its own and
@@ -505,8 +517,11 @@ def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, co
 
 
 def main(argv: list[str] | None = None) -> None:
-    defaults = PipelineConfig()
-    parser = argparse.ArgumentParser(description="Build every policy bundle of a robot from scratch.")
+    robot_parser = argparse.ArgumentParser(add_help=False)
+    robot_parser.add_argument("--robot", default="panda")
+    defaults = robot_config(robot_parser.parse_known_args(argv)[0].robot)
+    parser = argparse.ArgumentParser(description="Build every policy bundle of a robot from scratch (defaults: "
+                                     "that robot's budget, `robot_config`).")
     parser.add_argument("--robot", required=True, choices=robots.available_robots())
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--seed", type=non_negative_int, default=0)
@@ -544,7 +559,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="imitation steps of the policy that drives each round of corrections")
     parser.add_argument("--hosts", nargs="+", choices=HOSTS, default=list(defaults.hosts),
                         help="hosts trained beside BICPO-VLA (flow-matching is required: RTC guides it)")
-    parser.add_argument("--no-ablations", action="store_true", help="skip table 4's variants")
+    parser.add_argument("--no-ablations", dest="ablations", action="store_false", default=defaults.ablations,
+                        help="skip table 4's variants")
     args = parser.parse_args(argv)
     if "flow-matching" not in args.hosts:
         parser.error("--hosts must include flow-matching: RTC is its guided sampler")
@@ -561,7 +577,7 @@ def main(argv: list[str] | None = None) -> None:
                                        rank_unbounded=args.ranking == "unbounded"),
         dpo_trains=args.dpo_trains,
         corrections=args.corrections, correction_steps=args.correction_steps,
-        ablations=not args.no_ablations,
+        ablations=args.ablations,
     )  # fmt: skip
     print(build_all(args.robot, args.out, seed=args.seed, config=config))
 

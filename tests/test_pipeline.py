@@ -249,6 +249,21 @@ def test_the_preference_energy_window_reaches_the_candidates_and_so_dpo(tmp_path
     assert [c.dpo_trains for c in seen] == ["handoff", "handoff", "continuation"]
 
 
+def test_each_robot_gets_its_own_default_budget_and_flags_override_it(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(pipeline, "build_all", lambda robot, out, *, seed, config: seen.append((robot, config)))
+    pipeline.main(["--robot", "panda", "--out", str(tmp_path)])
+    pipeline.main(["--out", str(tmp_path), "--robot", "aloha"])
+    pipeline.main(["--robot", "aloha", "--out", str(tmp_path), "--demonstrations", "12", "--corrections", "0"])
+    panda, aloha, overridden = (config for _, config in seen)
+    assert panda == PipelineConfig() and panda.ablations
+    assert aloha == pipeline.robot_config("aloha") != panda
+    assert (aloha.demonstrations, aloha.corrections, aloha.ablations) == (480, 240, False)
+    assert aloha.bicpo == panda.bicpo and aloha.host_continued == panda.host_continued
+    assert (overridden.demonstrations, overridden.corrections, overridden.ablations) == (12, 0, False)
+    assert [robot for robot, _ in seen] == ["panda", "aloha", "aloha"]
+
+
 def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp_path, monkeypatch):
     """With continued segments, BICPO-VLA's imitation is trained on segment by segment, each in
     its own folder, and the warm-up (of the budget's scope) starts from the last; a host gets
