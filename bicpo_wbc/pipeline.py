@@ -18,8 +18,8 @@
    (`bicpo_wbc.train.dpo`); requests and pairs are kept under `OUT/preference/`;
 4. ablations (table 4 of `bicpo_wbc.evaluate`): BICPO-VLA variants without Haar coordinates,
    without instruction routing, and with the instruction at query or memory fusion, each trained
-   and preference-optimized like the full model at the ablation budget, beside a full model of
-   that budget and its warm-up ("without BICPO").
+   (on the corrected data) and preference-optimized like the full model at the ablation budget,
+   beside a full model of that budget and its warm-up ("without BICPO").
 
 The result is one folder of bundles: bicpo (after DPO), bicpo-sft, bicpo-warmup (before DPO),
 bicpo-imitation (without the continuation stage), flow-matching, rtc, legato, training-rtc, each
@@ -151,7 +151,7 @@ class PipelineConfig:
         correction_steps: imitation steps of each round's policy (the main budget's learning
             rate, proprio features and history dropout).
         ablations: build table 4's variants, at `ablation` (the budget the variants and their
-            own full model share, smaller than the main one).
+            own full model share: the main one's first 22000 imitation steps, its warm-up).
         candidates: how preference pairs are drawn and ranked (its seed is replaced by the run's);
             its energy_window (None: the whole chunk; 2: the first two entries from the
             handoff, BICPO-VLA's Haar pair (c_0, d_0)) is also the window every DPO and SFT
@@ -180,7 +180,8 @@ class PipelineConfig:
     max_takeover: tuple[int, ...] = (15, 30, 40)
     correction_steps: int = 3000
     ablations: bool = True
-    ablation: Budget = Budget(steps=1500, warmup_steps=500, lr=3e-4, proprio="position_velocity")
+    ablation: Budget = Budget(steps=14000, warmup_steps=1500, lr=1e-3, warmup_lr=1e-4, history_dropout=0.3,
+                              continued=CONTINUED_SEGMENTS[:1])  # fmt: skip
     candidates: CandidateConfig = CandidateConfig(candidates=8, pairs_per_request=3, rank_unbounded=True)
     dpo_beta_scale: float = 1.0
     dpo_trains: str = "handoff"
@@ -249,23 +250,25 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
                              bundles / sft, seed=seed, config=config)  # fmt: skip
     print(f"preference stages done ({time.perf_counter() - start:.0f} s)")
     if config.ablations:
-        ablations(robot, data, out, bundles, seed=seed, config=config)
+        ablations(robot, train_data, data, out, bundles, seed=seed, config=config)
         print(f"ablations done ({time.perf_counter() - start:.0f} s)")
     return bundles
 
 
-def bicpo_bundles(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> dict[str, Path]:
-    """BICPO-VLA's imitation and warm-up bundles at `config.bicpo` on `data`: imitation in
+def bicpo_bundles(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig,
+                  budget: Budget | None = None, variant: dict | None = None) -> dict[str, Path]:  # fmt: skip
+    """BICPO-VLA's imitation and warm-up bundles at `budget` (None: `config.bicpo`) on `data`,
+    of the architecture `variant` (ABLATIONS' switches; None: the full model): imitation in
     `out/bicpo`, its continued segments in `out/bicpo-continued-<j>` (j from 1) and the warm-up
     from the last of them, in `out/bicpo-warmup` (every part resumes, and a finished one is not
     trained again). Returns {"imitation": folder, "warmup": folder}."""
-    budget = config.bicpo
+    budget = config.bicpo if budget is None else budget
     common = dict(seed=seed, batch_size=config.batch_size, history_dropout=budget.history_dropout)
     warmup_lr = budget.lr if budget.warmup_lr is None else budget.warmup_lr
     imitation = out / "bicpo" / "imitation"
     if not _done(imitation):
         train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=0, lr=budget.lr,
-              proprio=budget.proprio, size=config.size, **common)  # fmt: skip
+              proprio=budget.proprio, size=config.size, variant=variant, **common)  # fmt: skip
     imitation = _continued(imitation, "bicpo", budget.continued, robot, data, out, common)
     warmup = out / "bicpo-warmup" / "final"
     if not _done(warmup):
@@ -497,23 +500,20 @@ def preference_data(
     return join_parts([(RequestBuffer.load(f / "requests"), PreferencePairs.load(f / "pairs")) for f in folders])
 
 
-def ablations(robot: str, data: Path, out: Path, bundles: Path, *, seed: int, config: PipelineConfig) -> None:
-    """Table 4's bundles: every ABLATIONS variant trained at `config.ablation` and optimized by
-    its own preference stage into `ablation-<name>`; the full variant's warm-up is also
-    `ablation-no-bicpo` (the full model without BICPO)."""
-    budget = config.ablation
+def ablations(robot: str, data: Path, replay: Path, out: Path, bundles: Path, *, seed: int,
+              config: PipelineConfig) -> None:  # fmt: skip
+    """Table 4's bundles: every ABLATIONS variant trained on `data` as BICPO-VLA is
+    (`bicpo_bundles` at `config.ablation`, in `out/ablations/<name>`) and optimized by its own
+    preference stage (replay data `replay`) into `ablation-<name>`; the full variant's warm-up is
+    also `ablation-no-bicpo` (the full model without BICPO)."""
     for name, variant in ABLATIONS.items():
-        run = out / "ablations" / name
-        if not _done(run / "final"):
-            train("bicpo", robot, data, run, steps=budget.steps, warmup_steps=budget.warmup_steps, lr=budget.lr,
-                  warmup_lr=budget.warmup_lr, proprio=budget.proprio, history_dropout=budget.history_dropout,
-                  variant=variant, seed=seed,
-                  batch_size=config.batch_size, size=config.size)  # fmt: skip
+        warmup = bicpo_bundles(robot, data, out / "ablations" / name, seed=seed, config=config, budget=config.ablation,
+                               variant=variant)["warmup"]  # fmt: skip
         if name == "full" and not _done(bundles / "ablation-no-bicpo"):
-            shutil.copytree(run / "final", bundles / "ablation-no-bicpo", dirs_exist_ok=True)
+            shutil.copytree(warmup, bundles / "ablation-no-bicpo", dirs_exist_ok=True)
         if not _done(bundles / f"ablation-{name}"):
-            preference_stage(robot, run / "final", data, out / "preference" / f"ablation-{name}",
-                             bundles / f"ablation-{name}", None, seed=seed, config=config)  # fmt: skip
+            preference_stage(robot, warmup, replay, out / "preference" / f"ablation-{name}", bundles / f"ablation-{name}",
+                             None, seed=seed, config=config)  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:

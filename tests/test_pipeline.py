@@ -4,6 +4,7 @@ changing only the parameters DPO may change."""
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -311,6 +312,51 @@ def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp
     plain = pipeline.host_bundle("flow-matching", "panda", demos, tmp_path, seed=0,
                                  config=dataclasses.replace(config, host_continued=()))  # fmt: skip
     assert plain == tmp_path / "flow-matching" / "final" and calls[-1][:2] == ("train", "flow-matching")
+
+
+def test_each_ablation_is_trained_as_bicpo_vla_is_and_optimized_from_its_warmup(tmp_path, monkeypatch):
+    """Every ABLATIONS variant gets BICPO-VLA's stages (imitation of its architecture, the
+    ablation budget's continued segment, the warm-up) on the training data, then its own
+    preference stage from that warm-up with the replay data; the full model's warm-up is also
+    "without BICPO"; a second call builds nothing."""
+    calls = []
+
+    def fake_train(kind, robot, data, out, *, steps, variant=None, **kwargs):
+        calls.append(("train", out.relative_to(tmp_path).as_posix(), data.name, steps, variant))
+        (out / "imitation").mkdir(parents=True, exist_ok=True)
+        (out / "imitation" / "bundle.json").write_text(json.dumps({"variant": variant}))
+
+    def fake_continue(source, robot, data, out, *, stage, steps, lr, **kwargs):
+        calls.append((stage, out.relative_to(tmp_path).as_posix(), data.name, steps))
+        folder = out / ("imitation" if stage == "imitation" else "final")
+        shutil.copytree(source, folder)
+        return folder
+
+    def fake_stage(robot, reference, replay, work, dpo_out, sft_out, *, seed, config):
+        calls.append(("preference", reference.relative_to(tmp_path).as_posix(), replay.name, dpo_out.name, sft_out))
+        shutil.copytree(reference, dpo_out)
+
+    monkeypatch.setattr(pipeline, "train", fake_train)
+    monkeypatch.setattr(pipeline, "continue_training", fake_continue)
+    monkeypatch.setattr(pipeline, "preference_stage", fake_stage)
+    budget = dataclasses.replace(PipelineConfig().ablation, steps=10, warmup_steps=4, continued=((6, 3e-4),))
+    config = PipelineConfig(ablation=budget)
+    data, replay, bundles = tmp_path / "corrected-3", tmp_path / "demos", tmp_path / "bundles"
+    pipeline.ablations("panda", data, replay, tmp_path, bundles, seed=0, config=config)
+    for name, variant in ABLATIONS.items():
+        run = f"ablations/{name}"
+        assert calls[:4] == [
+            ("train", f"{run}/bicpo", "corrected-3", 10, variant),
+            ("imitation", f"{run}/bicpo-continued-1", "corrected-3", 6),
+            ("warmup", f"{run}/bicpo-warmup", "corrected-3", 4),
+            ("preference", f"{run}/bicpo-warmup/final", "demos", f"ablation-{name}", None),
+        ]
+        assert json.loads((bundles / f"ablation-{name}" / "bundle.json").read_text()) == {"variant": variant}
+        del calls[:4]
+    assert calls == [] and json.loads((bundles / "ablation-no-bicpo" / "bundle.json").read_text()) == {"variant": {}}
+    pipeline.ablations("panda", data, replay, tmp_path, bundles, seed=0, config=config)
+    assert calls == []
+    assert PipelineConfig().ablation.steps + sum(s for s, _ in PipelineConfig().ablation.continued) == 22000
 
 
 def test_the_segments_flag_parses_steps_at_learning_rates(tmp_path, monkeypatch, capsys):
