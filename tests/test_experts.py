@@ -43,6 +43,15 @@ def test_panda_experts_succeed_through_the_executor(kind):
 
 
 @pytest.mark.slow
+def test_an_aloha_insertion_twists_over_a_near_straight_wrist_without_refusals():
+    # seed 3: the right arm holds the peg upright over a socket on the far side of the table, its
+    # wrist near straight, where a small turn about the vertical needs a large forearm roll
+    result = expert_episode(3, "aloha", "insert", delay=4)
+    assert result.success == (True,)
+    assert not [e for e in result.log.events if e.kind == "invalid_chunk"]
+
+
+@pytest.mark.slow
 def test_an_aloha_handover_succeeds():
     result = expert_episode(1, "aloha", "handover", delay=4)
     assert result.success == (True,)

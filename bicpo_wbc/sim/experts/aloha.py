@@ -7,6 +7,8 @@ Which arm acts follows from where the objects are: an arm reaches the table from
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -249,6 +251,45 @@ def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
 
 
+def _joint_paced(expert: Expert, arm: int, fraction: float, steps: int = 24) -> Callable[[Goal, Goal], float]:
+    """A stage's `min_duration`: the time in which the arm's joints follow its move with peak
+    speeds within `fraction` of v_max. The joint path is tracked by Newton steps of the arm's
+    Jacobian (J dq = [dp; dtheta], the world position and rotation-vector errors of its end
+    effector) through the move's poses at `steps` equal time steps of its minimum-jerk profile
+    s(u) = 10 u^3 - 15 u^4 + 6 u^5, from the arm's configuration now. Near the straight wrist a
+    small turn about the vertical needs a large forearm roll, most of it where the turn starts."""
+    robot = expert.robot
+    channels = list(expert.layout.arms[arm].arm_channels)
+    v_max = robot.spec.velocity_max[channels]
+    low, high = robot.spec.position_min[channels], robot.spec.position_max[channels]
+
+    def track(q: np.ndarray, position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """q (n,) after one Newton step of the arm's channels toward the pose."""
+        pose = robot.fk(q)[arm]
+        turn = Rotation.from_matrix(rotation @ pose[:3, :3].T).as_rotvec()
+        error = np.concatenate([position - pose[:3, 3], turn])
+        dq = np.linalg.lstsq(robot.jacobians(q)[arm][:, channels], error)[0]
+        q = q.copy()
+        q[channels] = np.clip(q[channels] + dq, low, high)
+        return q
+
+    def duration(start: Goal, goal: Goal) -> float:
+        s, g = start[arm], goal[arm]
+        q = expert.scene.servo.state.q
+        for _ in range(5):  # to the move's start pose
+            q = track(q, s.position, s.rotation)
+        turn = Rotation.from_matrix(g.rotation @ s.rotation.T).as_rotvec()
+        u = np.linspace(0.0, 1.0, steps + 1)
+        path = []
+        for x in u**3 * (10 - 15 * u + 6 * u**2):
+            rotation = Rotation.from_rotvec(x * turn).as_matrix() @ s.rotation
+            q = track(q, s.position + x * (g.position - s.position), rotation)
+            path.append(q[channels])
+        return float(np.max(np.abs(np.diff(path, axis=0)) * steps / (fraction * v_max)))
+
+    return duration
+
+
 def _insert_arm(expert: Expert, peg: np.ndarray, socket: np.ndarray) -> tuple[int, int | None]:
     """(the arm that inserts, the arm that first relays the peg to it through the table, or None).
 
@@ -266,6 +307,8 @@ def _insert_arm(expert: Expert, peg: np.ndarray, socket: np.ndarray) -> tuple[in
     return inserts[0], 1 - inserts[0]
 
 
+#: Peak joint speed of the twist, as a fraction of each joint's v_max (`_joint_paced`).
+TWIST_JOINT_SPEED = 0.25
 #: The peg hangs in a two-point grip and swings after a move: it is lowered into the hole once it
 #: hangs within this angle of the vertical, rad.
 PEG_SETTLED = np.radians(3.0)
@@ -277,8 +320,9 @@ INSERT_NEAR = 0.05
 def _aloha_insert(expert: Expert) -> tuple[Stage, ...]:
     """An arm grasps the peg top-down across its width, 2 cm from the end that turns up (after a
     relay through the table if the other arm reaches the peg), lifts it, turns it upright in
-    place (gripper horizontal), carries it above the socket, twists it parallel to the hole,
-    waits for it to hang still (PEG_SETTLED), lowers it in, lets go and retreats."""
+    place (gripper horizontal), carries it above the socket, twists it parallel to the hole (no
+    faster than its joints turn at TWIST_JOINT_SPEED, `_joint_paced`), waits for it to hang
+    still (PEG_SETTLED), lowers it in, lets go and retreats."""
     scene, config = expert.scene, expert.config
     arm, relay = _insert_arm(expert, scene.position("peg"), scene.position("socket"))
     size = scene.object("socket").spec.size
@@ -306,6 +350,7 @@ def _aloha_insert(expert: Expert) -> tuple[Stage, ...]:
             lambda entry: with_arm(entry, arm, _peg_pose(expert, arm, hole(-0.03), True)),
             gate=lambda: abs(scene.rotation("peg")[2, 0]) >= np.cos(PEG_SETTLED),
             requires=carried,
+            min_duration=_joint_paced(expert, arm, TWIST_JOINT_SPEED),
         ),
         Stage(
             "insert",

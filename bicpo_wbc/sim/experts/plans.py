@@ -8,6 +8,7 @@ called, so that a plan follows the objects as they move (m, rad).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -78,7 +79,7 @@ def pick(
         return held if stage.skip is None else lambda: held() or stage.skip()
 
     stages = pick_stages(expert, name, arm, grasp_height, toward_top)
-    return [Stage(s.name, s.goal, s.gate, s.requires, s.speed, skip=skip(s)) for s in stages]
+    return [replace(s, skip=skip(s)) for s in stages]
 
 
 def _carried(expert: Expert, name: str, arm: int, entry: Goal, center: np.ndarray, yaw: float) -> Goal:

@@ -195,6 +195,8 @@ class Stage:
         skip: when the plan starts (or restarts), its leading stages whose `skip` holds are
             skipped (a pick when the object is in hand already, an approach or a carry when the
             arm is above the grasp or the placing pose already).
+        min_duration: (start, goal) -> the shortest time its motion may take, s, beside the
+            peak speeds (e.g. from the joint speeds the move needs near a singularity).
     """
 
     name: str
@@ -203,6 +205,7 @@ class Stage:
     requires: Callable[[], bool] | None = None
     speed: float | None = None
     skip: Callable[[], bool] | None = None
+    min_duration: Callable[[Goal, Goal], float] | None = None
 
 
 @dataclass
@@ -296,11 +299,13 @@ class Expert:
         return _Span(index, goal, start, start + self._duration(self.stages[index], entry, goal))
 
     def _duration(self, stage: Stage, start: Goal, goal: Goal) -> float:
-        """Time for a stage's move from `start` to `goal` at its peak speeds, plus the dwell after a
-        gripper move, s."""
+        """Time for a stage's move from `start` to `goal` at its peak speeds (and at least its own
+        `min_duration`), plus the dwell after a gripper move, s."""
         config = self.config
         speed = config.speed if stage.speed is None else stage.speed
         duration = config.min_duration
+        if stage.min_duration is not None:
+            duration = max(duration, stage.min_duration(start, goal))
         for a, (s, g) in enumerate(zip(start, goal)):
             distance = float(np.linalg.norm(g.position - s.position))
             angle = float(np.linalg.norm(Rotation.from_matrix(g.rotation @ s.rotation.T).as_rotvec()))
