@@ -16,6 +16,7 @@ from bicpo_wbc.episodes import (
 from bicpo_wbc.runtime.executor import FixedDelay
 from bicpo_wbc.runtime.rollout import HandoffRollout
 from bicpo_wbc.sim.experts import ExpertConfig, ExpertError, make_expert
+from bicpo_wbc.sim.experts import aloha as aloha_experts
 from controllers.ik import ChunkIK, IKConfig
 from controllers.task_space import task_space_chunk
 from controllers.timing import ServoState
@@ -49,6 +50,22 @@ def test_an_aloha_insertion_twists_over_a_near_straight_wrist_without_refusals()
     result = expert_episode(3, "aloha", "insert", delay=4)
     assert result.success == (True,)
     assert not [e for e in result.log.events if e.kind == "invalid_chunk"]
+
+
+@pytest.mark.parametrize("seed, crowded", [(0, True), (17, False)])
+def test_an_aloha_relay_spot_is_clear_and_reachable_off_a_crowded_center_line(aloha, seed, crowded):
+    scene = sim.aloha_tabletop(robot=aloha)
+    rng = np.random.default_rng(seed)
+    scene.reset(rng)
+    expert = make_expert(scene, sample_task_of_kind(scene, rng, "insert"))
+    xy = aloha_experts._free_spot(expert, "peg")
+    radius = scene.object("peg").spec.footprint_radius
+    for o in scene.objects:
+        if o.spec.movable and o.spec.name != "peg":
+            gap = np.linalg.norm(xy - scene.position(o.spec.name)[:2]) - o.spec.footprint_radius - radius
+            assert gap >= aloha_experts.RELAY_CLEARANCE - 1e-9, (o.spec.name, gap)
+    assert all(aloha_experts._reaches(expert, arm, xy) for arm in (0, 1))
+    assert (0.0 < abs(xy[0]) <= aloha_experts.RELAY_OFFSET) if crowded else xy[0] == 0.0
 
 
 @pytest.mark.slow

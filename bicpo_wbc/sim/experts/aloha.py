@@ -36,6 +36,11 @@ HANDOVER_HEIGHT = 0.2
 #: grippers' finger capsules would come within the IK's minimum distance as it closes (the IK then
 #: holds the gripper open); 1 cm shallower, the grip slips once the giver lets go.
 RECEIVE_SHALLOWER = 0.003
+#: How far a relay spot may lie off the table's center line, m: as far as an arm that inserts may
+#: hold the peg upright toward its own side (INSERT_NEAR).
+RELAY_OFFSET = 0.05
+#: Gap kept between the footprints of a relayed object on its spot and of the other objects, m.
+RELAY_CLEARANCE = 0.03
 #: The receiver's rotation in the giver's frame: its fingers point back at the giver (-x) and
 #: close along the giver's z axis, on the two faces the giver's fingers leave free.
 _RECEIVING = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
@@ -95,8 +100,11 @@ def _turn_back(expert: Expert, arm: int) -> Stage:
 
 
 def _free_spot(expert: Expert, name: str) -> np.ndarray:
-    """A table point on the center line (x = 0) clear of the other objects, closest to the
-    object's y, where one arm leaves the object for the other (xy, m)."""
+    """A table point where one arm leaves the object for the other (xy, m), its footprint
+    RELAY_CLEARANCE clear of the other objects': on the center line (x = 0), closest to the
+    object's y; when the center line has none, the point within RELAY_OFFSET of it whose larger
+    distance to the two arms' bases is least; else the center line's point closest to the
+    object's y."""
     scene = expert.scene
     radius = scene.object(name).spec.footprint_radius
     others = [
@@ -105,20 +113,23 @@ def _free_spot(expert: Expert, name: str) -> np.ndarray:
         if o.spec.movable and o.spec.name != name
     ]
     y_min, y_max = scene.workspace[2] + radius, scene.workspace[3] - radius
-    candidates = sorted(np.linspace(y_min, y_max, 41), key=lambda y: abs(y - scene.position(name)[1]))
-    for y in candidates:
-        xy = np.array([0.0, y])
-        if all(np.linalg.norm(xy - c) >= r + radius + 0.03 for c, r in others):
+    ys = sorted(np.linspace(y_min, y_max, 41), key=lambda y: abs(y - scene.position(name)[1]))
+    center = [np.array([0.0, y]) for y in ys]
+    beside = [np.array([x, y]) for x in np.linspace(-RELAY_OFFSET, RELAY_OFFSET, 11) if x != 0.0 for y in ys]
+    beside.sort(key=lambda xy: float(np.max(np.linalg.norm(expert.bases[:, :2] - xy, axis=1))))
+    for xy in center + beside:
+        clear = all(np.linalg.norm(xy - c) >= r + radius + RELAY_CLEARANCE for c, r in others)
+        if clear and all(_reaches(expert, a, xy) for a in range(len(expert.grippers))):
             return xy
-    return np.array([0.0, candidates[0]])
+    return center[0]
 
 
 def _relay(
     expert: Expert, name: str, giver: int, taker: int, grasp_height: float | None = None, toward_top: float = 0.0
 ) -> list[Stage]:
     """Hand an object from one arm to the other through the table: the giver picks it (unless it
-    holds it already) and puts it on a free spot of the center line; it goes back home while the
-    taker comes to pick it there."""
+    holds it already) and puts it on a free spot (`_free_spot`); it goes back home while the taker
+    comes to pick it there."""
     spot: dict[str, np.ndarray] = {}
 
     def where() -> np.ndarray:
