@@ -130,6 +130,9 @@ def test_an_rtc_bundle_runs_its_hosts_weights_without_a_copy(panda, tmp_path):
     assert _same_weights(bundle.policy.host, fm.policy) and bundle.host == host
     assert bundle.layout == fm.layout and bundle.normalizer.to_json() == fm.normalizer.to_json()
     assert bundle.recipe == RECIPE
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "rtc").symlink_to(path, target_is_directory=True)  # no host beside the link
+    assert _same_weights(load_bundle(tmp_path / "elsewhere" / "rtc", robot="panda").policy.host, fm.policy)
     shutil.move(tmp_path / "bundles", tmp_path / "moved")  # the reference is relative: the folder moves whole
     assert _same_weights(load_bundle(tmp_path / "moved" / "rtc", robot="panda").policy.host, fm.policy)
     shutil.rmtree(tmp_path / "moved" / "flow-matching")

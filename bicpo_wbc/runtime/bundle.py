@@ -306,11 +306,12 @@ def load_bundle(path: str | Path, *, robot: str, kind: str | None = None) -> Bun
 
 
 def _load_rtc(path: Path, meta: dict[str, Any], robot: str, provenance: dict[str, Any]) -> Bundle:
-    """An RTC bundle: the flow-matching bundle at `path / meta["host"]`, wrapped in RTCSampler."""
+    """An RTC bundle: the flow-matching bundle at `path / meta["host"]`, wrapped in RTCSampler (the
+    reference is relative to where the bundle's folder really is, so a link to it loads too)."""
     meta_path = path / "bundle.json"
     if not isinstance(meta.get("host"), str) or not isinstance(meta.get("rtc"), dict):
         raise BundleError(f"{meta_path}: an 'rtc' bundle names its host bundle ('host') and its RTC config ('rtc')")
-    host = Path(os.path.normpath(path / meta["host"]))
+    host = Path(os.path.normpath(path.resolve() / meta["host"]))
     try:
         host_bundle = load_bundle(host, robot=robot, kind="flow-matching")
     except BundleError as exc:
