@@ -187,10 +187,9 @@ class PipelineConfig:
     dpo_trains: str = "handoff"
 
 
-#: Where a robot's budget departs from `PipelineConfig`'s (the Panda's): field -> value. An ALOHA
-#: episode costs about twice a Panda's to record (20 ms cycles over 14 channels and longer
-#: tasks), so it records two thirds of the demonstrations and a third of the corrections per
-#: round; table 4's ablations are the Panda's alone.
+#: Where a robot's budget departs from `PipelineConfig`'s (the Panda's): field -> value. ALOHA's
+#: episodes are longer and drive two arms, so it records fewer demonstrations and corrections
+#: per round; table 4's ablations are the Panda's alone.
 ROBOT_BUDGETS: dict[str, dict] = {"aloha": {"demonstrations": 480, "corrections": 240, "ablations": False}}
 
 
