@@ -45,6 +45,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bicpo_wbc import stats
+from bicpo_wbc.episode_store import EpisodeStore
 from bicpo_wbc.episodes import EpisodeResult, SourceFactory, expert_factory, run_episode
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.runtime.bundle import Bundle, load_bundle
@@ -286,6 +287,7 @@ def evaluate_settings(
     progress: bool = True,
     workers: int = 1,
     max_seconds: float | None = None,
+    store: EpisodeStore | None = None,
 ) -> list[MethodResult]:
     """Run every setting on the same fixed episode set (seed, 0..episodes-1), one result per
     setting in the order given.
@@ -300,6 +302,9 @@ def evaluate_settings(
             meanwhile); more runs them in that many worker processes (torch on one thread
             each), with the same results.
         max_seconds: simulated time each instruction gets, s (default POLICY_SECONDS[robot]).
+        store: where finished episodes are kept (`bicpo_wbc.episode_store`): an episode found
+            there is not run again, and each one that runs is kept as it finishes, so an
+            interrupted call resumes; None runs every episode and keeps none.
 
     Raises:
         EvaluationError: workers < 1 or a setting's merge is unknown.
@@ -318,17 +323,20 @@ def evaluate_settings(
     scales = robot_spec(robot).channel_scales
     seconds = POLICY_SECONDS[robot] if max_seconds is None else max_seconds
     jobs = [_EpisodeJob(setting, robot, seed, i, seconds) for setting in settings for i in range(episodes)]
-    bar = functools.partial(tqdm, total=len(jobs), desc=f"{robot} episodes", disable=not progress, leave=False)
-    if workers == 1 or len(jobs) <= 1:
+    outcomes = [None if store is None else store.load(job) for job in jobs]
+    missing = [j for j, outcome in enumerate(outcomes) if outcome is None]
+    bar = functools.partial(tqdm, total=len(missing), desc=f"{robot} episodes", disable=not progress, leave=False)
+    if workers == 1 or len(missing) <= 1:
         with _one_torch_thread():
             try:
-                outcomes = [_run_job(job) for job in bar(jobs)]
+                finished = (_run_job(jobs[j]) for j in missing)
+                _collect(bar(finished), missing, jobs, outcomes, store)
             finally:
                 _workbench.cache_clear()
     else:
-        pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=worker_context(), initializer=single_threaded)
+        pool = ProcessPoolExecutor(min(workers, len(missing)), mp_context=worker_context(), initializer=single_threaded)
         try:
-            outcomes = list(bar(pool.map(_run_job, jobs)))
+            _collect(bar(pool.map(_run_job, [jobs[j] for j in missing])), missing, jobs, outcomes, store)
         finally:  # an episode that raised cancels the episodes not yet started
             pool.shutdown(cancel_futures=True)
     results = []
@@ -350,6 +358,15 @@ def evaluate_settings(
             result.policy_errors += [e.detail for e in episode.log.events if e.kind == "source_error"]
         results.append(result)
     return results
+
+
+def _collect(finished, missing: list[int], jobs: list[_EpisodeJob], outcomes: list, store: EpisodeStore | None):
+    """Put each finished episode (in the order of `missing`, indices into `jobs`) into
+    `outcomes`, keeping it in `store` as it arrives."""
+    for j, result in zip(missing, finished):
+        outcomes[j] = result
+        if store is not None:
+            store.save(jobs[j], result)
 
 
 def worker_context() -> multiprocessing.context.BaseContext:

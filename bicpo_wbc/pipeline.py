@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import hashlib
 import json
 import shutil
 import time
@@ -55,6 +54,7 @@ from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episodes import make_scene_instruction_episode
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.runtime.bundle import (
+    bundle_digest,
     load_bundle,
     save_derived,
     save_preference_report,
@@ -424,20 +424,6 @@ class PreferenceDataError(BicpoError):
 
 #: The file in a preference work folder that names what its parts were recorded from.
 PROVENANCE_FILE = "provenance.json"
-
-
-def bundle_digest(path: Path) -> str:
-    """SHA-256 over the files of the bundle at `path` (relative names and contents, its
-    preference report left out) and, for an RTC bundle, over its host's as well: two bundles
-    with the same digest sample the same chunks."""
-    digest, folders = hashlib.sha256(), [Path(path)]
-    host = json.loads((Path(path) / "bundle.json").read_text()).get("host")
-    if isinstance(host, str):
-        folders.append(Path(path) / host)
-    for folder in folders:
-        for file in sorted(f for f in folder.rglob("*") if f.is_file() and f.name != "preference.json"):
-            digest.update(file.relative_to(folder).as_posix().encode() + b"\0" + file.read_bytes())
-    return digest.hexdigest()
 
 
 def _claim_work_folder(work: Path, provenance: dict) -> None:

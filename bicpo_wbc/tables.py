@@ -9,7 +9,9 @@ to it. `--robot`, `--bundles`, `--aloha-bundles`, `--episodes`, `--seeds dev|tes
 episode sets of `bicpo_wbc.evaluate.SEED_SETS`: dev for choices, test, the default, for the
 reported tables) and `--tables 1,4` select; `--sampling-steps 1` runs every BICPO-VLA bundle
 with the paper's two expert evaluations instead of the Euler steps its config names;
-`--workers 2` runs the episodes in two processes (the numbers do not depend on it).
+`--workers 2` runs the episodes in two processes (the numbers do not depend on it); `--store
+DIR` keeps every finished episode there, so an interrupted run resumes and a row that two tables
+share runs once (`bicpo_wbc.episode_store`).
 
 Each row is a `bicpo_wbc.evaluate.Method` run by `bicpo_wbc.evaluate.evaluate_settings`; the
 tables and the paired comparisons under them are that library's (`table`, `comparison_table`).
@@ -21,6 +23,7 @@ import functools
 from pathlib import Path
 
 from bicpo_wbc.cli import positive_int
+from bicpo_wbc.episode_store import EpisodeStore
 from bicpo_wbc.evaluate import (
     POLICY_SECONDS,
     EvaluationError,
@@ -111,13 +114,16 @@ def run_table(
     figures: Path,
     sampling_steps: int | None = None,
     workers: int = 1,
+    store: EpisodeStore | None = None,
 ) -> str:
     """The Markdown of one table (see TABLE_TITLES; table 5 is table 1 on the robot given, the
     ALOHA suite from `main`) on the named episode set `seeds` ("dev" or "test", SEED_SETS),
     under its heading and with the command that reproduces it, and below it the first row
     paired against every other row of its delay (`comparison_table`).
     `sampling_steps` overrides the BICPO-VLA bundles' own (`Method`); `workers` processes run
-    the episodes (`evaluate_settings`: the numbers do not depend on it)."""
+    the episodes (`evaluate_settings`: the numbers do not depend on it); `store` keeps the
+    finished episodes, so that an interrupted table resumes and rows shared with another table
+    run once."""
     if number not in TABLE_TITLES:
         raise EvaluationError(f"table {number}: known tables are {sorted(TABLE_TITLES)}")
     seed = seed_set(seeds)
@@ -131,7 +137,8 @@ def run_table(
     which = "dev (for choices, not for reporting)" if seeds == "dev" else "test (reported, never tuned on)"
     parts = [f"### Table {number}. {TABLE_TITLES[number]}", f"Command: `{command}`",
              f"Episodes: the {which} set, seeds ({seed}, 0..{episodes - 1})."]  # fmt: skip
-    run = functools.partial(evaluate_settings, robot=robot, episodes=episodes, seed=seed, workers=workers)
+    run = functools.partial(evaluate_settings, robot=robot, episodes=episodes, seed=seed, workers=workers,
+                            store=store)  # fmt: skip
     if number in (1, 5):
         methods, missing = _methods(bundles, HANDOFF_ROWS, sampling_steps)
         results = run([Setting(m, "random") for m in methods])
@@ -197,6 +204,11 @@ def main(argv: list[str] | None = None) -> None:
         "--workers", type=positive_int, default=1,
         help="processes that run the episodes, torch on one thread each (default 1; the numbers do not depend on it)",
     )  # fmt: skip
+    parser.add_argument(
+        "--store", type=Path, default=None, metavar="DIR",
+        help="keep every finished episode in DIR and reuse it (resumes an interrupted run; the key covers the "
+        "bundle's files and the code, so an edit of either runs the episode again)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     try:
         tables = [int(t) for t in args.tables.split(",")]
@@ -212,6 +224,7 @@ def main(argv: list[str] | None = None) -> None:
         markdown = run_table(
             number, robot, folder, episodes=args.episodes, seeds=args.seeds, figures=args.results.parent,
             sampling_steps=args.sampling_steps, workers=args.workers,
+            store=None if args.store is None else EpisodeStore(args.store),
         )  # fmt: skip
         write_section(args.results, f"{robot}:table{number}", f"{markdown}\n\n{stamp}")
         print(markdown, flush=True)

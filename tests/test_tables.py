@@ -11,8 +11,14 @@ def test_the_tables_run_on_a_named_seed_set_the_test_set_by_default(capsys, monk
     with pytest.raises(SystemExit) as exit_:
         tables.main(["--seeds", "val", "--tables", "1"])
     assert exit_.value.code == 2 and "invalid choice: 'val'" in capsys.readouterr().err
-    seen = []
-    monkeypatch.setattr(tables, "evaluate_settings", lambda settings, **kwargs: seen.append(kwargs["seed"]) or [])
+    seen, stores = [], []
+
+    def evaluate_settings(settings, **kwargs):
+        seen.append(kwargs["seed"])
+        stores.append(kwargs["store"])
+        return []
+
+    monkeypatch.setattr(tables, "evaluate_settings", evaluate_settings)
     monkeypatch.setattr(tables, "plot_handoffs", lambda results, path, pairs: path)
     monkeypatch.setattr(tables, "single_threaded", lambda: None)
     for seeds in ("dev", "test"):
@@ -22,8 +28,11 @@ def test_the_tables_run_on_a_named_seed_set_the_test_set_by_default(capsys, monk
         assert f"seeds ({seed_set(seeds)}, 0..2)" in markdown
     assert seen == [SEED_SETS["dev"], SEED_SETS["test"]]
     tables.main(["--tables", "1", "--bundles", str(tmp_path), "--results", str(tmp_path / "RESULTS.md")])
-    assert seen[-1] == SEED_SETS["test"]
+    assert seen[-1] == SEED_SETS["test"] and stores[-1] is None
     assert "--seeds test" in (tmp_path / "RESULTS.md").read_text()
+    tables.main(["--tables", "1", "--bundles", str(tmp_path), "--results", str(tmp_path / "RESULTS.md"),
+                 "--store", str(tmp_path / "episodes")])  # fmt: skip
+    assert stores[-1].folder == tmp_path / "episodes" and (tmp_path / "episodes").is_dir()
 
 
 def test_a_row_names_its_merge_and_candidates_or_takes_the_defaults(tmp_path):

@@ -29,6 +29,7 @@ the mismatch when something is wrong.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import subprocess
@@ -96,6 +97,22 @@ class Bundle:
     commit: str | None = None
     preference_report: dict[str, Any] | None = None
     host: Path | None = None
+
+
+def bundle_digest(path: Path) -> str:
+    """SHA-256 over the files of the bundle at `path` (relative names and contents, its
+    preference report left out) and, for an RTC bundle, over its host's as well: two bundles
+    with the same digest sample the same chunks (the host found as `load_bundle` finds it,
+    from the folder's real location)."""
+    path = Path(path)
+    digest, folders = hashlib.sha256(), [path]
+    host = json.loads((path / "bundle.json").read_text()).get("host")
+    if isinstance(host, str):
+        folders.append(path.resolve() / host)
+    for folder in folders:
+        for file in sorted(f for f in folder.rglob("*") if f.is_file() and f.name != "preference.json"):
+            digest.update(file.relative_to(folder).as_posix().encode() + b"\0" + file.read_bytes())
+    return digest.hexdigest()
 
 
 def source_commit(folder: str | Path | None = None) -> str | None:
