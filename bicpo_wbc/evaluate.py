@@ -583,34 +583,60 @@ def paired_comparisons(
     return pairs
 
 
-def comparison_table(results: list[MethodResult], reference: int = 0) -> str:
+def comparison_table(results: list[MethodResult], reference: int = 0, *, rows: Sequence[int] | None = None) -> str:
     """Markdown of `paired_comparisons`: the reference row minus (over) each other row of its
-    delay setting; empty without another such row."""
-    pairs = paired_comparisons(results, reference)
+    delay setting (only those of `rows`, indices into `results`, when given); empty without
+    another such row."""
+    pairs = [(j, c) for j, c in paired_comparisons(results, reference) if rows is None or j in rows]
     if not pairs:
         return ""
     ref = results[reference]
+    intro = f"Paired against {ref.name} (k = {ref.delay}), on the same {pairs[0][1].episodes} episodes; "
+    return _comparison_markdown(intro, f"{ref.name} against", f"only row, only {ref.name}",
+                                [(results[j].name, c) for j, c in pairs])  # fmt: skip
+
+
+def variant_comparison_table(results: list[MethodResult], variants: Sequence[tuple[str, str]]) -> str:
+    """Markdown: each (base, variant) pair of row names, the variant row paired against its
+    base row on the same episodes (`bicpo_wbc.stats.compare_paired`: success difference variant
+    minus base, cost ratios variant over base); pairs with a row absent from `results` are left
+    out, and the table is empty without a pair.
+
+    Raises:
+        StatsError: a variant ran on other episodes than its base (count or seed).
+    """
+    by_name = {(r.name, r.delay): r for r in results}
+    entries = []
+    for base, variant in variants:
+        for delay in dict.fromkeys(r.delay for r in results):
+            if (base, delay) in by_name and (variant, delay) in by_name:
+                a, b = by_name[base, delay], by_name[variant, delay]
+                entries.append((f"{variant} (k = {delay}) against {base}", stats.compare_paired(a.paired(), b.paired())))
+    if not entries:
+        return ""
+    intro = f"Each variant paired against its base row, on the same {entries[0][1].episodes} episodes; "
+    return _comparison_markdown(intro, "variant against base", "only base, only variant", entries, signs="variant")
+
+
+def _comparison_markdown(intro: str, first_column: str, discordant: str,
+                         entries: list[tuple[str, stats.PairedComparison]], *, signs: str = "reference") -> str:  # fmt: skip
+    """The table of paired comparisons under `intro`: one line per (row label, comparison)."""
+    order = "variant minus base, ratios variant over base" if signs == "variant" else "ratios of mean cost per handoff"
     lines = [
-        (
-            f"Paired against {ref.name} (k = {ref.delay}), on the same {pairs[0][1].episodes} episodes; "
-            f"95% paired bootstrap intervals over episodes ({stats.DEFAULT_RESAMPLES} resamples), "
-            "ratios of mean cost per handoff, McNemar exact test on the discordant episodes:"
-        ),
+        f"{intro}95% paired bootstrap intervals over episodes ({stats.DEFAULT_RESAMPLES} resamples), {order}, "
+        "McNemar exact test on the discordant episodes:",
         "",
-        (
-            f"| {ref.name} against | SR difference [95% CI] | McNemar p (only row, only {ref.name}) | "
-            "J_jump ratio [95% CI] | J_trend ratio [95% CI] |"
-        ),
+        f"| {first_column} | SR difference [95% CI] | McNemar p ({discordant}) | J_jump ratio [95% CI] | J_trend ratio [95% CI] |",
         "|---|---|---|---|---|",
     ]
-    for j, c in pairs:
-        r, d = results[j], c.success_difference
+    for label, c in entries:
+        d = c.success_difference
         ratios = [
             "n/a" if math.isnan(x.estimate) else f"{x.estimate:.2f} [{x.low:.2f}, {x.high:.2f}]"
             for x in (c.jump_ratio, c.trend_ratio)
         ]
         lines.append(
-            f"| {r.name} | {d.estimate:+.0%} [{d.low:+.0%}, {d.high:+.0%}] | {c.mcnemar_p:.3f} "
+            f"| {label} | {d.estimate:+.0%} [{d.low:+.0%}, {d.high:+.0%}] | {c.mcnemar_p:.3f} "
             f"({c.discordant[0]}, {c.discordant[1]}) | {ratios[0]} | {ratios[1]} |"
         )
     return "\n".join(lines)

@@ -35,6 +35,7 @@ from bicpo_wbc.evaluate import (
     seed_set,
     single_threaded,
     table,
+    variant_comparison_table,
 )
 
 #: A row is (name, bundle folder[, merge[, best_of]]) (`bicpo_wbc.evaluate.Method`); these are
@@ -70,6 +71,15 @@ TRACE_PAIRS = (
     ("RTC", "RTC (continuity DPO)"),
     ("Legato", "Legato (continuity DPO)"),
     ("training-time RTC", "training-time RTC (continuity DPO)"),
+)
+#: Tables 1 and 5 pair each preference stage's rows (DPO and chosen-only SFT) against the
+#: reference it started from, (reference row, stage row); the first row is paired against the others.
+PREFERENCE_PAIRS = TRACE_PAIRS + (
+    ("BICPO-VLA (warm-up, no DPO)", "BICPO-VLA (chosen-only SFT)"),
+    ("flow matching, naive async", "flow matching (chosen-only SFT)"),
+    ("RTC", "RTC (chosen-only SFT)"),
+    ("Legato", "Legato (chosen-only SFT)"),
+    ("training-time RTC", "training-time RTC (chosen-only SFT)"),
 )
 #: Table 2 and 3 rows: BICPO-VLA and each host, as deployed.
 DELAY_ROWS = (("BICPO-VLA (DPO)", "bicpo"), ("flow matching, naive async", "flow-matching"), ("RTC", "rtc"),
@@ -119,7 +129,8 @@ def run_table(
     """The Markdown of one table (see TABLE_TITLES; table 5 is table 1 on the robot given, the
     ALOHA suite from `main`) on the named episode set `seeds` ("dev" or "test", SEED_SETS),
     under its heading and with the command that reproduces it, and below it the first row
-    paired against every other row of its delay (`comparison_table`).
+    paired against every other row of its delay (`comparison_table`; in tables 1 and 5 the rows
+    of a preference stage are instead paired against their reference, PREFERENCE_PAIRS).
     `sampling_steps` overrides the BICPO-VLA bundles' own (`Method`); `workers` processes run
     the episodes (`evaluate_settings`: the numbers do not depend on it); `store` keeps the
     finished episodes, so that an interrupted table resumes and rows shared with another table
@@ -144,7 +155,9 @@ def run_table(
         results = run([Setting(m, "random") for m in methods])
         figure = plot_handoffs(results, figures / f"{robot}_handoffs.png", pairs=TRACE_PAIRS)
         parts.append(table(results))
-        parts.append(comparison_table(results))
+        stage_rows = {variant for _, variant in PREFERENCE_PAIRS}
+        parts.append(comparison_table(results, rows=[j for j, r in enumerate(results) if r.name not in stage_rows]))
+        parts.append(variant_comparison_table(results, PREFERENCE_PAIRS))
         if missing:
             parts.append("Not built for this run: " + "; ".join(missing) + ".")
         parts.append(f"![handoff traces and cost distributions]({figure.name})")

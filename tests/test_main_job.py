@@ -6,7 +6,14 @@ import sys
 import numpy as np
 import pytest
 
-from bicpo_wbc.evaluate import MethodResult, as_json, comparison_table, table, wilson_interval
+from bicpo_wbc.evaluate import (
+    MethodResult,
+    as_json,
+    comparison_table,
+    table,
+    variant_comparison_table,
+    wilson_interval,
+)
 from bicpo_wbc.run import main, parse_delay
 
 
@@ -147,6 +154,21 @@ def test_the_comparison_under_a_table_pairs_the_first_row_with_the_others():
 
     with pytest.raises(StatsError, match="episode seeds differ"):
         comparison_table([results[0], other_episodes])
+
+
+def test_a_preference_stages_rows_are_paired_against_the_reference_they_started_from():
+    results = [_result("BICPO-VLA", 0.5), _result("host", success=((False,), (False,))), _result("host DPO", 0.5),
+               _result("other DPO")]  # fmt: skip
+    text = variant_comparison_table(results, [("host", "host DPO"), ("missing", "other DPO")])
+    assert "Each variant paired against its base row, on the same 2 episodes" in text
+    assert "variant minus base, ratios variant over base" in text
+    # the DPO row won the host's failed episode 0 at half its J_jump; the pair with a missing base is left out
+    assert "| host DPO (k = random) against host | +50% [+0%, +100%] | 1.000 (0, 1) | 0.50 [0.50, 0.50] |" in text
+    assert "other DPO" not in text
+    assert variant_comparison_table(results, [("missing", "host DPO")]) == ""
+    # the first row's comparison can leave the stage rows to that table
+    only_host = comparison_table(results, rows=[1])
+    assert "| host |" in only_host and "| host DPO |" not in only_host and "| other DPO |" not in only_host
 
 
 @pytest.mark.parametrize(("folder", "override", "expected"), [("bicpo", None, 2), ("bicpo", 1, 1), ("rtc", 1, None)])
