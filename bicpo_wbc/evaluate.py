@@ -615,13 +615,15 @@ def variant_comparison_table(results: list[MethodResult], variants: Sequence[tup
     if not entries:
         return ""
     intro = f"Each variant paired against its base row, on the same {entries[0][1].episodes} episodes; "
-    return _comparison_markdown(intro, "variant against base", "only base, only variant", entries, signs="variant")
+    return _comparison_markdown(intro, "variant against base", "only base, only variant", entries,
+                                order="variant minus base, ratios variant over base")  # fmt: skip
 
 
 def _comparison_markdown(intro: str, first_column: str, discordant: str,
-                         entries: list[tuple[str, stats.PairedComparison]], *, signs: str = "reference") -> str:  # fmt: skip
-    """The table of paired comparisons under `intro`: one line per (row label, comparison)."""
-    order = "variant minus base, ratios variant over base" if signs == "variant" else "ratios of mean cost per handoff"
+                         entries: list[tuple[str, stats.PairedComparison]], *,
+                         order: str = "ratios of mean cost per handoff") -> str:  # fmt: skip
+    """The table of paired comparisons under `intro`, saying `order` (which way the differences
+    and ratios go): one line per (row label, comparison)."""
     lines = [
         f"{intro}95% paired bootstrap intervals over episodes ({stats.DEFAULT_RESAMPLES} resamples), {order}, "
         "McNemar exact test on the discordant episodes:",
