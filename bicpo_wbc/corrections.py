@@ -20,10 +20,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from bicpo_wbc.data import Episode, generate_episodes
+from bicpo_wbc.episode_store import EpisodeStore
 from bicpo_wbc.episodes import EXPERT_SECONDS, run_episode
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.runtime.bundle import Bundle, load_bundle
@@ -112,8 +114,24 @@ def correction_episode(bundle_path: str | Path, seed: int, takeover: int, suite:
 CORRECTION_SEED_OFFSET = 500_000
 
 
-def _correction(job: tuple[str, int, int, str]) -> Episode | None:
-    return correction_episode(*job)
+@dataclasses.dataclass(frozen=True)
+class CorrectionJob:
+    """One correction episode to record (`correction_episode`'s arguments), picklable and
+    keyed by `bicpo_wbc.episode_store`."""
+
+    bundle: str
+    seed: int
+    takeover: int
+    suite: str
+
+    def stored_as(self, digest: Callable[[str | Path], str]) -> dict:
+        """The episode as the store keys it: the driving bundle as `digest(path)`."""
+        return {"correction": {"bundle": digest(self.bundle), "seed": self.seed, "takeover": self.takeover,
+                               "suite": self.suite}}  # fmt: skip
+
+
+def _correction(job: CorrectionJob) -> Episode | None:
+    return correction_episode(job.bundle, job.seed, job.takeover, job.suite)
 
 
 def record_corrections(
@@ -125,15 +143,20 @@ def record_corrections(
     workers: int,
     suite: str = "panda",
     first: int = 0,
+    store: EpisodeStore | None = None,
 ) -> list[Episode]:
     """`count` correction episodes in fresh scenes, the takeover request drawn uniformly from
     1..max_takeover; returns the ones the expert finished (successful, labelled).
 
     first: index of the first scene, so that a later round of corrections (driven by a policy
-    trained on the earlier rounds) records scenes the earlier rounds did not."""
+    trained on the earlier rounds) records scenes the earlier rounds did not.
+    store: where each finished episode is kept as it arrives; a round interrupted and run
+    again loads those instead of recording them anew (the takeovers are drawn before any
+    episode runs, so the round's episodes are the same either way)."""
     if max_takeover < 1 or first < 0:
         raise CorrectionError(f"max_takeover = {max_takeover}, first = {first}: expected >= 1 and >= 0")
     rng = np.random.default_rng([seed, 2, first])
     base = CORRECTION_SEED_OFFSET + seed * 1_000_003 + first
-    jobs = [(str(bundle_path), base + i, int(rng.integers(1, max_takeover + 1)), suite) for i in range(count)]
-    return [e for e in generate_episodes(_correction, jobs, workers=workers) if e is not None and e.success]
+    jobs = [CorrectionJob(str(bundle_path), base + i, int(rng.integers(1, max_takeover + 1)), suite) for i in range(count)]
+    episodes = generate_episodes(_correction, jobs, workers=workers, store=store)
+    return [e for e in episodes if e is not None and e.success]

@@ -52,6 +52,7 @@ where a policy drove first, `bicpo_wbc.corrections`): only chunks from there on 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import shutil
@@ -59,7 +60,7 @@ import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -67,6 +68,9 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from bicpo_wbc.errors import BicpoError
+
+if TYPE_CHECKING:
+    from bicpo_wbc.episode_store import EpisodeStore
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -646,18 +650,36 @@ def generate_episodes(
     *,
     workers: int | None = None,
     progress: bool = True,
+    store: EpisodeStore | None = None,
 ) -> list[Episode]:
     """Run `make_episode(seed)` for every seed (an int, or e.g. a (scene, variant) tuple), in
     parallel processes, with a progress bar.
 
     `make_episode` must be a module-level function (it is sent to worker processes). The result
     is in seed order whatever the workers' timing, so a dataset is reproducible from its seeds.
+    `store` (seeds must then be store jobs, `bicpo_wbc.episode_store.StoredJob`): each result is
+    kept there as it arrives, and a seed already kept is loaded instead of run, so an
+    interrupted recording resumes with the same results.
     """
-    workers = workers or min(len(seeds), os.cpu_count() or 1)
-    if workers <= 1:
-        return [make_episode(seed) for seed in tqdm(seeds, disable=not progress, desc="episodes")]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(tqdm(pool.map(make_episode, seeds), total=len(seeds), disable=not progress, desc="episodes"))
+    kept = {} if store is None else {i: store.load(seed) for i, seed in enumerate(seeds) if store.has(seed)}
+    missing = [i for i in range(len(seeds)) if i not in kept]
+    workers = workers or min(max(len(missing), 1), os.cpu_count() or 1)
+    bar = functools.partial(tqdm, total=len(seeds), initial=len(kept), disable=not progress, desc="episodes")
+    if workers <= 1 or len(missing) <= 1:
+        _collect(bar(make_episode(seeds[i]) for i in missing), missing, seeds, kept, store)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            _collect(bar(pool.map(make_episode, [seeds[i] for i in missing])), missing, seeds, kept, store)
+    return [kept[i] for i in range(len(seeds))]
+
+
+def _collect(finished, missing: list[int], seeds: list, kept: dict, store: EpisodeStore | None) -> None:
+    """Put the episodes of `finished` (those of `missing`, in order) into `kept` by seed index,
+    keeping each in `store` as it arrives."""
+    for i, episode in zip(missing, finished):
+        kept[i] = episode
+        if store is not None:
+            store.save(seeds[i], episode)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,13 +1,14 @@
-"""Finished evaluation episodes kept on disk, so that an interrupted table resumes where it
-stopped and a row two tables share (the same bundle, merge, delay and episode) runs once.
+"""Finished episodes kept on disk, so that an interrupted table or round of corrections resumes
+where it stopped and a row two tables share (the same bundle, merge, delay and episode) runs once.
 
 An episode's result is a function of its job alone (`bicpo_wbc.evaluate._EpisodeJob`: the
-method, delay, chain length, robot, seed set, index and simulated seconds), of the bundle's
-files and of the code that runs it. The store's key hashes all three: the method with its
-bundle replaced by `bundle_digest`, and `source_digest` over the project's code and robot
+method, delay, chain length, robot, seed set, index and simulated seconds;
+`bicpo_wbc.corrections.CorrectionJob`: the driving bundle, scene seed, takeover and suite), of
+the bundles' files and of the code that runs it. The store's key hashes all three: the job with
+its bundles replaced by `bundle_digest`, and `source_digest` over the project's code and robot
 models, so an edit of either runs the episode again instead of reusing a stale result. Entries
-are pickled `EpisodeResult`s, one file per episode, written atomically; load a store only from a
-folder you wrote yourself (unpickling runs code).
+are pickled results, one file per episode, written atomically; load a store only from a folder
+you wrote yourself (unpickling runs code).
 """
 
 from __future__ import annotations
@@ -20,13 +21,9 @@ import os
 import pickle
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any, Callable, Protocol
 
 from bicpo_wbc.runtime.bundle import bundle_digest
-
-if TYPE_CHECKING:
-    from bicpo_wbc.episodes import EpisodeResult
-    from bicpo_wbc.evaluate import _EpisodeJob
 
 #: The top-level packages whose files decide what an episode does (their bundles excluded).
 SOURCE_PACKAGES = ("bicpo_wbc", "controllers", "policies", "robots")
@@ -48,6 +45,15 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
+class StoredJob(Protocol):
+    """A job whose result the store keeps: an evaluation episode (`bicpo_wbc.evaluate`) or a
+    correction episode (`bicpo_wbc.corrections.CorrectionJob`)."""
+
+    def stored_as(self, digest: Callable[[str | Path], str]) -> dict:
+        """What the job runs, JSON-able, each bundle named by `digest(path)` (its content)."""
+        ...
+
+
 class EpisodeStore:
     """A folder of finished episodes, one file per episode job (see the module docstring).
 
@@ -59,27 +65,26 @@ class EpisodeStore:
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
 
-    def key(self, job: _EpisodeJob) -> str:
-        """The job's entry name: SHA-256 of the job (its method's bundle as `bundle_digest`) and
-        `source_digest`."""
-        method = dataclasses.asdict(job.setting.method)
-        bundle = job.setting.method.bundle
-        method["bundle"] = None if bundle is None else _bundle_digest(Path(bundle).resolve())
-        method.pop("name")  # a row's name changes nothing it runs
-        described = {"method": method, "delay": job.setting.delay, "chain_length": job.setting.chain_length,
-                     "robot": job.robot, "seed": job.seed, "index": job.index, "max_seconds": job.max_seconds,
-                     "source": source_digest()}  # fmt: skip
+    def key(self, job: StoredJob) -> str:
+        """The job's entry name: SHA-256 of what the job runs (`job.stored_as`, its bundles as
+        `bundle_digest`) and `source_digest`."""
+        described = {**job.stored_as(lambda bundle: _bundle_digest(Path(bundle).resolve())), "source": source_digest()}
         return hashlib.sha256(json.dumps(described, sort_keys=True, default=repr).encode()).hexdigest()
 
-    def load(self, job: _EpisodeJob) -> EpisodeResult | None:
-        """The stored result of `job`, or None when it has not run."""
+    def has(self, job: StoredJob) -> bool:
+        """Whether `job` has run (its result may be None: an episode that kept nothing)."""
+        return (self.folder / f"{self.key(job)}.pkl").is_file()
+
+    def load(self, job: StoredJob) -> Any:
+        """The stored result of `job`, or None when it has not run (`has` tells the two Nones
+        apart)."""
         path = self.folder / f"{self.key(job)}.pkl"
         if not path.is_file():
             return None
         with path.open("rb") as file:
             return pickle.load(file)
 
-    def save(self, job: _EpisodeJob, result: EpisodeResult) -> None:
+    def save(self, job: StoredJob, result: Any) -> None:
         """Keep `result` as the entry of `job` (written to a temporary file, then renamed, so an
         interrupted write leaves no entry)."""
         handle, temporary = tempfile.mkstemp(dir=self.folder, suffix=".tmp")

@@ -35,7 +35,7 @@ import dataclasses
 import functools
 import math
 import multiprocessing
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -259,6 +259,15 @@ class _EpisodeJob:
     seed: int
     index: int
     max_seconds: float
+
+    def stored_as(self, digest: Callable[[str | Path], str]) -> dict:
+        """The episode as `bicpo_wbc.episode_store` keys it: the row's name left out (it changes
+        nothing the episode runs), the bundle as `digest(path)`."""
+        method = dataclasses.asdict(self.setting.method)
+        method.pop("name")
+        method["bundle"] = None if self.setting.method.bundle is None else digest(self.setting.method.bundle)
+        return {"method": method, "delay": self.setting.delay, "chain_length": self.setting.chain_length,
+                "robot": self.robot, "seed": self.seed, "index": self.index, "max_seconds": self.max_seconds}  # fmt: skip
 
 
 def evaluate_method(

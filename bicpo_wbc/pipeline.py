@@ -51,6 +51,7 @@ from bicpo_wbc.cli import (
 )
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
+from bicpo_wbc.episode_store import EpisodeStore
 from bicpo_wbc.episodes import make_scene_instruction_episode
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.runtime.bundle import (
@@ -309,7 +310,8 @@ def corrected_demonstrations(robot: str, data: Path, out: Path, *, seed: int, co
 
     Round j's episodes are driven by a BICPO-VLA imitation policy (`out/bicpo-round-j`) trained on
     `out/corrected-<j-1>` (the demonstrations for j = 1), each round in scenes of its own;
-    `out/corrected-j` holds everything up to round j. A finished round is not recorded again."""
+    `out/corrected-j` holds everything up to round j. A finished round is not recorded again, and
+    an interrupted one resumes from the episodes it kept (`out/bicpo-round-j/correction-episodes`)."""
     if not config.max_takeover:
         raise ValueError("PipelineConfig.max_takeover is empty: no round of corrections to record")
     budget, train_data = config.bicpo, data
@@ -323,7 +325,8 @@ def corrected_demonstrations(robot: str, data: Path, out: Path, *, seed: int, co
                       proprio=budget.proprio, history_dropout=budget.history_dropout, seed=seed,
                       batch_size=config.batch_size, size=config.size)  # fmt: skip
             episodes = record_corrections(policy / "imitation", config.corrections, seed=seed, max_takeover=max_takeover,
-                                          workers=config.workers, suite=robot, first=(j - 1) * config.corrections)  # fmt: skip
+                                          workers=config.workers, suite=robot, first=(j - 1) * config.corrections,
+                                          store=EpisodeStore(policy / "correction-episodes"))  # fmt: skip
             print(f"corrections, round {j}: {len(episodes)} of {config.corrections} episodes finished by the expert")
             earlier = load_dataset(train_data, with_stats=False).episodes
             write_dataset(corrected, list(earlier) + episodes, robot=robot, fps=demos.info["fps"])

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from bicpo_wbc.corrections import CorrectionError, TakeoverSource, correction_episode
+from bicpo_wbc.episode_store import EpisodeStore
 
 PANDA = Path(__file__).resolve().parents[1] / "bicpo_wbc" / "checkpoints" / "panda"
 
@@ -53,7 +54,7 @@ def test_each_round_of_corrections_records_scenes_of_its_own(monkeypatch):
 
     jobs = {}
 
-    def fake_generate(make, round_jobs, workers):
+    def fake_generate(make, round_jobs, workers, store):
         jobs[len(jobs)] = round_jobs
         return [None, SimpleNamespace(success=False), SimpleNamespace(success=True)]
 
@@ -61,8 +62,30 @@ def test_each_round_of_corrections_records_scenes_of_its_own(monkeypatch):
     kept = corrections.record_corrections("b", 4, seed=0, max_takeover=6, workers=1)
     corrections.record_corrections("b", 4, seed=0, max_takeover=6, workers=1, first=4)
     assert len(kept) == 1 and kept[0].success  # only the episodes the expert finished
-    seeds = [[job[1] for job in jobs[r]] for r in (0, 1)]
+    seeds = [[job.seed for job in jobs[r]] for r in (0, 1)]
     assert seeds[1] == [s + 4 for s in seeds[0]] and not set(seeds[0]) & set(seeds[1])
-    assert all(1 <= job[2] <= 6 for r in (0, 1) for job in jobs[r])
+    assert all(1 <= job.takeover <= 6 for r in (0, 1) for job in jobs[r])
     with pytest.raises(CorrectionError, match="first = -1"):
         corrections.record_corrections("b", 4, seed=0, max_takeover=6, workers=1, first=-1)
+
+
+@pytest.mark.slow
+def test_a_round_of_corrections_kept_in_a_store_is_loaded_again_not_recorded(tmp_path, monkeypatch):
+    import bicpo_wbc.corrections as corrections
+
+    store = EpisodeStore(tmp_path / "store")
+    kwargs = dict(seed=0, max_takeover=2, workers=1, first=3)
+    recorded = corrections.record_corrections(PANDA / "bicpo-imitation", 2, store=store, **kwargs)
+    assert len(list((tmp_path / "store").glob("*.pkl"))) == 2
+
+    def refuse(job):
+        raise AssertionError(f"correction episode {job.seed} recorded again")
+
+    monkeypatch.setattr(corrections, "_correction", refuse)
+    loaded = corrections.record_corrections(PANDA / "bicpo-imitation", 2, store=store, **kwargs)
+    assert [e.seed for e in loaded] == [e.seed for e in recorded]
+    for a, b in zip(loaded, recorded):
+        np.testing.assert_array_equal(a.action, b.action)
+        assert a.labelled_from == b.labelled_from
+    with pytest.raises(AssertionError, match="recorded again"):  # another round's scenes are not in the store
+        corrections.record_corrections(PANDA / "bicpo-imitation", 2, store=store, **{**kwargs, "first": 5})

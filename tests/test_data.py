@@ -10,6 +10,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from bicpo_wbc.episode_store import EpisodeStore
 from bicpo_wbc.data import (
     DatasetError,
     Episode,
@@ -185,6 +186,47 @@ def test_parallel_generation_is_in_seed_order(tmp_path):
     serial = generate_episodes(make_synthetic_episode, seeds, workers=1, progress=False)
     for a, b in zip(parallel, serial):
         np.testing.assert_array_equal(a.action, b.action)
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticJob:
+    """A store job for `make_synthetic_episode`; seed 0 keeps nothing (None)."""
+
+    seed: int
+
+    def stored_as(self, digest) -> dict:
+        return {"synthetic": self.seed}
+
+
+RAN: list[int] = []
+STOP_AT: set[int] = set()
+
+
+def _synthetic_or_stop(job: SyntheticJob) -> Episode | None:
+    if job.seed in STOP_AT:
+        raise KeyboardInterrupt
+    RAN.append(job.seed)
+    return None if job.seed == 0 else make_synthetic_episode(job.seed)
+
+
+def test_an_interrupted_generation_resumes_from_its_store_with_the_same_episodes(tmp_path):
+    jobs = [SyntheticJob(s) for s in (5, 0, 4, 2, 7)]
+    store = EpisodeStore(tmp_path / "store")
+    RAN.clear()
+    STOP_AT.add(4)  # the first run is stopped at seed 4
+    with pytest.raises(KeyboardInterrupt):
+        generate_episodes(_synthetic_or_stop, jobs, workers=1, progress=False, store=store)
+    assert [store.has(j) for j in jobs] == [True, True, False, False, False]
+    STOP_AT.clear()
+    RAN.clear()
+    resumed = generate_episodes(_synthetic_or_stop, jobs, workers=1, progress=False, store=store)
+    assert RAN == [4, 2, 7]  # the kept episodes (the None of seed 0 too) were loaded, not run
+    assert resumed[1] is None and [e.seed for e in resumed if e is not None] == [5, 4, 2, 7]
+    for got, want in zip([resumed[i] for i in (0, 2, 3, 4)], [make_synthetic_episode(s) for s in (5, 4, 2, 7)]):
+        np.testing.assert_array_equal(got.action, want.action)
+    RAN.clear()
+    again = generate_episodes(_synthetic_or_stop, jobs, workers=2, progress=False, store=store)
+    assert RAN == [] and [e is None for e in again] == [e is None for e in resumed]
 
 
 def test_bad_datasets_name_the_file(tmp_path):

@@ -206,6 +206,7 @@ def test_the_corrected_demonstrations_add_each_round_of_labelled_corrections_onc
 
     def fake_record(bundle, count, **kwargs):
         calls.append(("record", bundle, count, kwargs["max_takeover"], kwargs["first"]))
+        assert kwargs["store"].folder == bundle.parent / "correction-episodes"  # an interrupted round resumes
         return [dataclasses.replace(moving_episode(make_scene("panda"), 7 + kwargs["first"]), labelled_from=10)]
 
     monkeypatch.setattr(pipeline, "train", fake_train)
