@@ -264,8 +264,9 @@ class JointTiming:
         Raises:
             InvalidTargetError: the target is malformed or outside the position limits.
             TrajectoryError: Ruckig fails, or its trajectory leaves the position limits even
-                when the target is to be reached at rest, or the state's velocity and
-                acceleration carry it past a limit whatever the target.
+                when the target is to be reached at rest and the degrees of freedom that leave
+                them turn back, or the state's velocity and acceleration carry it past a limit
+                whatever the target.
         """
         target = self.check_target(target)
         trajectory = Trajectory(self.n)
@@ -359,7 +360,11 @@ class JointTiming:
         last is also taken within POSITION_SLACK (Ruckig's round-off at a limit, or the small
         overshoot of a target at a limit that its time-optimal profile may make), unless the
         start state's own motion carries it further past a limit than PREFERRED_SLACK
-        (`_carried_outside`): then no trajectory stays inside.
+        (`_carried_outside`): then no trajectory stays inside. Where the last attempt leaves
+        POSITION_SLACK though the state is not carried outside (a degree of freedom decelerating
+        toward a target on its limit, whose profile to rest there overshoots it by micrometres),
+        those degrees of freedom turn back before the limit instead and the others keep that
+        attempt's profiles (`_turn_back`).
         An attempt for which Ruckig finds no profile (its numerical failures, e.g. "error in step 1"
         for a degree of freedom a few nanoradians from its target while accelerating) passes to
         the next one, as one outside the limits does; when the last finds none either, the cycle
@@ -376,14 +381,14 @@ class JointTiming:
             (self._zeros, _SYNCHRONIZED),
             (self._zeros, _UNSYNCHRONIZED),
         )
-        last = len(attempts) - 1
+        last, braked = len(attempts) - 1, False
         for attempt in range(first_attempt, len(attempts)):
             inp.target_velocity, inp.synchronization = attempts[attempt]
             try:
                 self._calculate(trajectory, target)
             except TrajectoryError:  # Ruckig found no profile for this attempt: the next, more cautious one
                 if attempt == last:
-                    checked = self._brake(trajectory, start, target)
+                    checked, braked = self._brake(trajectory, start, target), True
                     break
                 continue
             checked = self._ranges_of(start, trajectory)
@@ -397,6 +402,10 @@ class JointTiming:
             )
         if self._first_outside(checked, POSITION_SLACK) is None:  # at rest, unsynchronized
             return
+        if not braked:
+            checked = self._turn_back(trajectory, start, target, checked)
+            if self._first_outside(checked, POSITION_SLACK) is None:
+                return
         raise TrajectoryError(
             f"no trajectory to target {target} from q {list(inp.current_position)}, "
             f"v {list(inp.current_velocity)} stays inside the position limits"
@@ -419,6 +428,35 @@ class JointTiming:
             self._calculate(trajectory, target)
         finally:
             inp.control_interface = ControlInterface.Position
+        return self._ranges_of(start, trajectory)
+
+    def _turn_back(
+        self,
+        trajectory: Trajectory,
+        start: list[list[float]],
+        target: list[float],
+        checked: tuple[list[int], list[int], list[float], list[float]],
+    ) -> tuple[list[int], list[int], list[float], list[float]]:
+        """Fill `trajectory` with the unsynchronized profiles to `target` at rest, except that each
+        degree of freedom whose profile there (its exact range in `checked`) leaves the limits by
+        more than POSITION_SLACK heads for v_max T back from its start position, away from the
+        limit it would pass: it brakes as hard as the jerk allows and turns back before the limit
+        (a profile that must end at rest on a target at the limit cannot brake that hard, and
+        passes it by micrometres). The next cycle plans from where it turns. Returns the exact
+        ranges (`_exact_ranges`)."""
+        q_low, q_high = self._slack_limits[POSITION_SLACK]
+        start_q, turned = start[0], list(target)
+        for _, dof, low, high in zip(*checked):
+            if high > q_high[dof]:
+                turned[dof] = max(start_q[dof] - self._v_max[dof] * self._period, self._q_min[dof])
+            elif low < q_low[dof]:
+                turned[dof] = min(start_q[dof] + self._v_max[dof] * self._period, self._q_max[dof])
+        inp = self._input
+        inp.target_position, inp.target_velocity, inp.synchronization = turned, self._zeros, _UNSYNCHRONIZED
+        try:
+            self._calculate(trajectory, turned)
+        finally:
+            inp.target_position = target
         return self._ranges_of(start, trajectory)
 
     def _ranges_of(

@@ -351,3 +351,102 @@ def test_a_state_ruckig_finds_no_position_profile_for_brakes_to_rest(panda):
         np.testing.assert_array_equal(getattr(rolled, field), getattr(stepped, field))
     follow = JointTiming(spec).plan(stepped, target)  # the next cycle plans toward the target again
     np.testing.assert_allclose(follow.trajectory.at_time(follow.trajectory.duration)[0], target, atol=1e-12)
+
+
+def test_a_gripper_decelerating_onto_its_limit_turns_back_instead_of_ending_the_episode(aloha):
+    """The servo state of a recorded ALOHA correction episode: the left gripper 22 um below its
+    open limit, opening at 4.5 mm/s while decelerating at 0.39 m/s^2, commanded to the limit.
+    Every profile that ends at rest on the limit passes it by 1-2 um (beyond POSITION_SLACK),
+    though braking as hard as the jerk allows turns it 1.9 um short of it: the gripper turns
+    back there, the other joints keep their profiles toward the target, and the next cycle
+    reaches the limit from where it turned."""
+    spec = aloha.spec
+    q = np.array([0.020610123982827414, -0.9801969113652124, 1.058900964300373, -0.021250500861034624,
+                  0.13142295273755758, 0.015704338253628346, 0.03697842818356122, 0.03270142321821548,
+                  -0.8951178652900869, 1.171786202879784, -0.011058838724588124, -0.42516143900405934,
+                  0.010195359087117096, 0.0369338155577934])  # fmt: skip
+    v = np.array([0.10468689738221708, 0.19661189518057104, -0.34664126527788397, -0.1486013107419744,
+                  0.4165709314049866, 0.09972233301453634, 0.0045391174941404695, 0.04195602747271654,
+                  -0.09332427891839339, 0.04530924127976729, -0.026655388059578948, -0.11787620428453957,
+                  0.03684655728732347, 0.0019874958049237506])  # fmt: skip
+    a = np.zeros(14)
+    a[6] = -0.3883165678506476
+    target = np.array([0.02748965527721651, -0.9662393796511639, 1.0426381135240796, -0.03029780191505,
+                       0.16047175504079011, 0.023433025696603393, 0.037, 0.038891172780583495,
+                       -0.8968175899985904, 1.1766474973044467, -0.009130659236718344, -0.4347299708750077,
+                       0.008274042057567052, 0.036336968707573844])  # fmt: skip
+    assert target[6] == spec.position_max[6]
+    timing = JointTiming(spec)
+    state = ServoState(q=q, v=v, a=a, command=target)
+    inp = timing._input  # reaching the limit at rest, each joint on its own, passes it by about 1 um
+    inp.current_position, inp.current_velocity, inp.current_acceleration = q.tolist(), v.tolist(), a.tolist()
+    inp.target_position, inp.target_velocity, inp.synchronization = target.tolist(), [0.0] * spec.n, _UNSYNCHRONIZED
+    at_rest = Trajectory(spec.n)
+    timing._calculate(at_rest, target.tolist())
+    assert at_rest.position_extrema[6].max > spec.position_max[6] + 5 * POSITION_SLACK
+    plan = timing.plan(state, target)
+    extrema = plan.trajectory.position_extrema
+    assert max(e.max - high for e, high in zip(extrema, spec.position_max)) <= POSITION_SLACK
+    assert max(low - e.min for e, low in zip(extrema, spec.position_min)) <= POSITION_SLACK
+    assert spec.position_max[6] - extrema[6].max > 1e-6  # it turned short of the limit
+    others = [d for d in range(spec.n) if d != 6]
+    for t in (0.005, plan.period):  # the other joints keep their profiles toward the target at rest
+        np.testing.assert_array_equal(np.array(plan.trajectory.at_time(t)[0])[others], np.array(at_rest.at_time(t)[0])[others])
+    stepped = JointTiming(spec).step(state, target)
+    rolled = JointTiming(spec).run_checked(state, target[None])
+    for field in ("q", "v", "a", "command"):
+        np.testing.assert_array_equal(getattr(rolled, field), getattr(stepped, field))
+    follow = JointTiming(spec).plan(stepped, target)
+    assert follow.trajectory.position_extrema[6].max <= spec.position_max[6] + POSITION_SLACK
+    assert abs(follow.trajectory.at_time(follow.trajectory.duration)[0][6] - target[6]) < 1e-12
+
+
+def _rest_stop(spec, dof: int, v: float, a: float) -> float:
+    """How far degree of freedom `dof` travels from velocity v and acceleration a to rest (v = a
+    = 0) on the time-optimal stop (Ruckig's velocity control)."""
+    from ruckig import ControlInterface, InputParameter, Ruckig
+
+    inp = InputParameter(1)
+    inp.control_interface = ControlInterface.Velocity
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [v], [a]
+    inp.target_velocity, inp.target_acceleration = [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration = [spec.velocity_max[dof]], [spec.acceleration_max[dof]]
+    inp.max_jerk = [spec.jerk_max[dof]]
+    stop = Trajectory(1)
+    Ruckig(1).calculate(inp, stop)
+    return stop.position_extrema[0].max
+
+
+@settings(max_examples=200, deadline=None)
+@given(speed=st.floats(0.01, 1.0), accel=st.floats(-1.0, 1.0), share=st.floats(0.0, 1.0), seed=st.integers(0, 2**32 - 1))
+def test_a_target_on_a_limit_approached_from_a_state_that_can_stop_short_is_planned_inside(aloha, speed, accel, share, seed):
+    """A gripper opening at `speed` v_max with acceleration `accel` a_max, commanded onto its
+    limit from a gap between how far it must travel before it can turn back
+    (`unavoidable_range`) and how far it travels to come to rest (`share` of the way from the
+    one to the other), where no profile that ends at rest on the limit stays inside; the arm
+    joints move toward random targets. Some trajectory stays inside, so the cycle is planned,
+    inside the limits."""
+    from controllers.extrema import unavoidable_range
+
+    spec = aloha.spec
+    g = 6
+    v_g, a_g = speed * spec.velocity_max[g], accel * spec.acceleration_max[g]
+    turn = unavoidable_range(np.zeros(1), np.array([v_g]), np.array([a_g]), spec.acceleration_max[[g]],
+                             spec.jerk_max[[g]])[1][0]  # fmt: skip
+    rest = _rest_stop(spec, g, v_g, a_g)
+    if rest - turn < 10 * POSITION_SLACK:
+        return  # no state between the two to test
+    rng = np.random.default_rng(seed)
+    q = aloha.random_configuration(rng, margin=0.2)
+    q[g] = spec.position_max[g] - (turn + share * (rest - turn))
+    v = rng.uniform(-0.3, 0.3, spec.n) * spec.velocity_max
+    v[g] = v_g
+    a = np.zeros(spec.n)
+    a[g] = a_g
+    target = np.clip(q + rng.uniform(-1, 1, spec.n) * spec.velocity_max * spec.control_period, spec.position_min,
+                     spec.position_max)  # fmt: skip
+    target[g] = spec.position_max[g]
+    plan = JointTiming(spec).plan(ServoState(q=q, v=v, a=a, command=target), target)
+    extrema = plan.trajectory.position_extrema
+    assert max(e.max - hi for e, hi in zip(extrema, spec.position_max)) <= POSITION_SLACK
+    assert max(lo - e.min for e, lo in zip(extrema, spec.position_min)) <= POSITION_SLACK
