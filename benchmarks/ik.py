@@ -1,6 +1,6 @@
 """IK cost and tracking: daqp beside osqp in one run, per robot.
 
-    python benchmarks/ik.py [--chunks 40] [--repeats 3] [--horizon 16] [--speed 0.25]
+    python benchmarks/ik.py [--chunks 40] [--repeats 3] [--horizon 16] [--speed 0.25] [--against REV]
 
 Chunks are reachable: the forward kinematics of a random walk of joint configurations that
 starts at a random collision-free configuration near home and moves each joint by up to
@@ -13,7 +13,9 @@ the seed's end-effector poses (into the table, unreachable): every waypoint spen
 iterations and collision avoidance is active; median time per chunk (daqp). Self-collision: the
 same chunks mapped by daqp without the spec's self-collision groups (only the table and, on ALOHA,
 the other arm), and the ratio of the full IK's time to that one's: what checking the robot's own
-body costs.
+body costs. `--against REV`: the same chunks mapped by daqp with the QP's collision rows as
+`controllers/collision_limit.py` computed them at the git commit REV ("base"), the ratio of its
+time to the current one's, and whether every chunk's targets and reports came out the same.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import numpy as np
 
 import robots
 from controllers.ik import ChunkIK, IKConfig
+from controllers.safety import resolve_groups
 from controllers.task_space import task_space_chunk
 from robots.model import Robot
 
@@ -66,6 +69,21 @@ def stress_chunks(ik: ChunkIK, chunks):
     return out
 
 
+def with_baseline_collision_rows(ik: ChunkIK, commit: str) -> ChunkIK:
+    """`ik` with its QP's collision limit replaced by `ActiveCollisionLimit` as it was at `commit`,
+    on the same pairs and settings."""
+    from rollout import _git_module  # benchmarks/rollout.py, beside this script
+
+    module = _git_module(commit, ("controllers/collision_limit.py",), "baseline_collision_limit", {})
+    config = ik.config
+    ik._collision = module.ActiveCollisionLimit(
+        ik.model, resolve_groups(ik.model, ik.spec), gain=config.collision_gain,
+        minimum_distance=config.min_distance + config.collision_margin, detection_distance=config.detection_distance,
+    )  # fmt: skip
+    ik.checker = ik._collision.checker
+    return ik
+
+
 def _fastest(ik: ChunkIK, chunk: np.ndarray, seed: np.ndarray, repeats: int):
     best, result = np.inf, None
     for _ in range(repeats):
@@ -81,6 +99,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--horizon", type=int, default=16)
     parser.add_argument("--speed", type=float, default=0.25)
+    parser.add_argument("--against", default=None, metavar="REV", help="git commit of the collision rows to compare")
     args = parser.parse_args()
     print(f"machine: {platform.machine()} {platform.processor() or ''}, python {platform.python_version()}")
     print(f"chunks of H = {args.horizon}, joint steps up to {args.speed} v_max T; times: median over chunks")
@@ -92,16 +111,22 @@ def main() -> None:
         robot = robots.load_robot(name)
         solvers = {solver: ChunkIK(robot, IKConfig(solver=solver)) for solver in ("daqp", "osqp")}
         solvers["no-self"] = ChunkIK(without_self_collision(robot), IKConfig(solver="daqp"))
+        if args.against:
+            solvers["base"] = with_baseline_collision_rows(ChunkIK(robot, IKConfig(solver="daqp")), args.against)
         chunks = reachable_chunks(solvers["daqp"], np.random.default_rng(0), args.chunks, args.horizon, args.speed)
         times = {solver: [] for solver in solvers}
-        reports, valid = [], 0
+        reports, valid, same = [], 0, 0
         for chunk, seed in chunks:
+            results = {}
             for solver, ik in solvers.items():
-                elapsed, result = _fastest(ik, chunk, seed, args.repeats)
+                elapsed, results[solver] = _fastest(ik, chunk, seed, args.repeats)
                 times[solver].append(elapsed)
-                if solver == "daqp":
-                    reports.extend(result.reports)
-                    valid += result.valid
+            reports.extend(results["daqp"].reports)
+            valid += results["daqp"].valid
+            if "base" in results:
+                same += np.array_equal(results["base"].targets, results["daqp"].targets) and (
+                    results["base"].reports == results["daqp"].reports
+                )
         daqp_t, osqp_t, no_self_t = (float(np.median(times[s])) for s in ("daqp", "osqp", "no-self"))
         stress = stress_chunks(solvers["daqp"], chunks)
         stress_t = float(np.median([_fastest(solvers["daqp"], c, s, args.repeats)[0] for c, s in stress]))
@@ -117,6 +142,10 @@ def main() -> None:
             f"{np.percentile(orientation, 95) * 1e3:6.3f}mrad {valid:3d}/{len(chunks)} {stress_t * 1e3:6.2f}ms "
             f"{no_self_t * 1e3:7.2f}ms {daqp_t / no_self_t:11.2f}x"
         )
+        if args.against:
+            base_t = float(np.median(times["base"]))
+            print(f"{'':6s} base ({args.against}) {base_t * 1e3:.2f}ms per chunk, base / daqp {base_t / daqp_t:.3f}x, "
+                  f"the same targets and reports: {same}/{len(chunks)} chunks")
 
 
 if __name__ == "__main__":

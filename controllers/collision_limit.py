@@ -15,7 +15,6 @@ from __future__ import annotations
 import mink
 import mujoco
 import numpy as np
-from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
 from controllers.safety import CollisionChecker
 
@@ -44,22 +43,38 @@ class ActiveCollisionLimit(mink.CollisionAvoidanceLimit):
             broadphase=False,
         )
         self.checker = CollisionChecker(model, self.geom_id_pairs, cap=detection_distance)
+        pairs = np.asarray(self.checker.pairs, dtype=int).reshape(-1, 2)
+        self._pair_list = [(int(g1), int(g2)) for g1, g2 in pairs]
+        self._body_list = [(int(b1), int(b2)) for b1, b2 in model.geom_bodyid[pairs]]
+        self._from, self._to = self._fromto[:3], self._fromto[3:]
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> mink.Constraint:
+        """mink's rows for the pairs within the detection distance: per pair, the contact normal
+        n (from the first geom's nearest point to the second's, normalized) times the difference
+        of the two points' translational Jacobians, as `compute_contact_normal_jacobian` computes
+        it (the same operations, without its per-call overhead), its sign turned for pairs apart."""
         model, data = self.model, configuration.data
-        distmax, d_min = self.collision_detection_distance, self.minimum_distance_from_collisions
-        rows, bounds = [], []
-        for p in self.checker.near(data, distmax).tolist():
-            g1, g2 = self.checker.pairs[p]
-            dist = mujoco.mj_geomDistance(model, data, g1, g2, distmax, self._fromto)
+        distmax, d_min, gain = self.collision_detection_distance, self.minimum_distance_from_collisions, self.gain
+        near = self.checker.near(data, distmax).tolist()
+        G, h = np.empty((len(near), model.nv)), np.empty(len(near))
+        fromto, start, end, normal, jac1, jac2 = self._fromto, self._from, self._to, self._normal, self._jac1, self._jac2
+        rows = 0
+        for p in near:
+            g1, g2 = self._pair_list[p]
+            dist = mujoco.mj_geomDistance(model, data, g1, g2, distmax, fromto)
             if dist >= distmax - 1e-12:
                 continue
-            row = compute_contact_normal_jacobian(
-                model, data, g1, g2, self._fromto, self._normal, self._jac1, self._jac2
-            )
-            rows.append(-row if dist >= 0 else row)
-            slack = self.gain * (dist - d_min) / dt if dist > d_min else 0.0
-            bounds.append(slack + self.bound_relaxation)
+            b1, b2 = self._body_list[p]
+            np.subtract(end, start, out=normal)
+            mujoco.mju_normalize3(normal)
+            mujoco.mj_jac(model, data, jac2, None, end, b2)
+            mujoco.mj_jac(model, data, jac1, None, start, b1)
+            jac2 -= jac1
+            row = normal @ jac2
+            G[rows] = -row if dist >= 0 else row
+            slack = gain * (dist - d_min) / dt if dist > d_min else 0.0
+            h[rows] = slack + self.bound_relaxation
+            rows += 1
         if not rows:
             return mink.Constraint()
-        return mink.Constraint(G=np.array(rows), h=np.array(bounds))
+        return mink.Constraint(G=G[:rows], h=h[:rows])
