@@ -140,6 +140,7 @@ class PipelineConfig:
             the episode set "preference" (`bicpo_wbc.evaluate.SEED_SETS`, disjoint from dev
             and test), each a scene of its own.
         dpo_steps, dpo_lr: optimizer steps and AdamW learning rate of every DPO and SFT run.
+        preference_stages: the references (of PREFERENCE_STAGES) whose preference stage runs.
         workers: processes that record demonstrations.
         corrections: correction episodes (`bicpo_wbc.corrections`) per round, added to the
             demonstrations every policy is then trained on; 0 trains them on the demonstrations
@@ -176,6 +177,7 @@ class PipelineConfig:
     dpo_episodes: int = 220
     dpo_steps: int = 600
     dpo_lr: float = 2e-4
+    preference_stages: tuple[str, ...] = tuple(reference for reference, _, _ in PREFERENCE_STAGES)
     workers: int = 2
     corrections: int = 720
     max_takeover: tuple[int, ...] = (15, 30, 40)
@@ -189,9 +191,14 @@ class PipelineConfig:
 
 
 #: Where a robot's budget departs from `PipelineConfig`'s (the Panda's): field -> value. ALOHA's
-#: episodes are longer and drive two arms, so it records fewer demonstrations and corrections
-#: per round; table 4's ablations are the Panda's alone.
-ROBOT_BUDGETS: dict[str, dict] = {"aloha": {"demonstrations": 480, "corrections": 240, "ablations": False}}
+#: episodes are longer and drive two arms, and its IK checks many more pairs per candidate, so it
+#: records fewer demonstrations, corrections per round and preference episodes (a failing
+#: episode makes five times the Panda's requests), and runs the preference stages of BICPO-VLA
+#: and its flow-matching host only; table 4's ablations are the Panda's alone.
+ROBOT_BUDGETS: dict[str, dict] = {
+    "aloha": {"demonstrations": 480, "corrections": 240, "ablations": False, "dpo_episodes": 40,
+              "preference_stages": ("bicpo-warmup", "flow-matching")},
+}  # fmt: skip
 
 
 def robot_config(robot: str) -> PipelineConfig:
@@ -244,15 +251,24 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
     save_rtc_bundle(bundles / "rtc", host=bundles / "flow-matching", rtc=RTCConfig(execution_horizon=fm.layout.stride),
                     recipe={"pipeline": _config_json(config), "seed": seed})  # fmt: skip
     print(f"imitation done ({time.perf_counter() - start:.0f} s)")
-    for reference, dpo, sft in PREFERENCE_STAGES:
-        if _done(bundles / reference) and not (_done(bundles / dpo) and _done(bundles / sft)):
-            preference_stage(robot, bundles / reference, data, out / "preference" / reference, bundles / dpo,
-                             bundles / sft, seed=seed, config=config)  # fmt: skip
+    preference_stages(robot, bundles, data, out, seed=seed, config=config)
     print(f"preference stages done ({time.perf_counter() - start:.0f} s)")
     if config.ablations:
         ablations(robot, train_data, data, out, bundles, seed=seed, config=config)
         print(f"ablations done ({time.perf_counter() - start:.0f} s)")
     return bundles
+
+
+def preference_stages(robot: str, bundles: Path, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> None:
+    """The preference stage (`preference_stage`) of each reference in `config.preference_stages`
+    whose bundle is in `bundles` and whose DPO and SFT bundles are not yet (PREFERENCE_STAGES
+    names them), with its work folder in `out/preference/<reference>`."""
+    for reference, dpo, sft in PREFERENCE_STAGES:
+        if reference not in config.preference_stages:
+            continue
+        if _done(bundles / reference) and not (_done(bundles / dpo) and _done(bundles / sft)):
+            preference_stage(robot, bundles / reference, data, out / "preference" / reference, bundles / dpo,
+                             bundles / sft, seed=seed, config=config)  # fmt: skip
 
 
 def bicpo_bundles(robot: str, data: Path, out: Path, *, seed: int, config: PipelineConfig,
@@ -530,6 +546,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--host-lr", type=positive_float, default=defaults.host_lr)
     parser.add_argument("--host-continued", type=segments, default=defaults.host_continued, metavar="STEPS@LR,...",
                         help="the hosts' imitation segments after --host-steps ('none')")
+    parser.add_argument("--dpo-episodes", type=positive_int, default=defaults.dpo_episodes,
+                        help="full-length episodes whose requests each preference stage records")
+    parser.add_argument("--preference-stages", nargs="+", default=list(defaults.preference_stages),
+                        choices=[reference for reference, _, _ in PREFERENCE_STAGES],
+                        help="the references whose preference stage runs")
     parser.add_argument("--dpo-steps", type=non_negative_int, default=defaults.dpo_steps)
     parser.add_argument("--dpo-lr", type=positive_float, default=defaults.dpo_lr)
     parser.add_argument("--dpo-window", type=positive_int, default=defaults.candidates.energy_window,
@@ -559,6 +580,7 @@ def main(argv: list[str] | None = None) -> None:
                                   history_dropout=args.history_dropout, continued=args.continued,
                                   warmup_trains=args.warmup_trains),
         host_steps=args.host_steps, host_lr=args.host_lr, host_continued=args.host_continued,
+        dpo_episodes=args.dpo_episodes, preference_stages=tuple(args.preference_stages),
         dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
         dpo_beta_scale=args.dpo_beta_scale, hosts=tuple(args.hosts),
         candidates=dataclasses.replace(defaults.candidates, energy_window=args.dpo_window,

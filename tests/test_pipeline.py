@@ -263,7 +263,26 @@ def test_each_robot_gets_its_own_default_budget_and_flags_override_it(tmp_path, 
     assert (aloha.demonstrations, aloha.corrections, aloha.ablations) == (480, 240, False)
     assert aloha.bicpo == panda.bicpo and aloha.host_continued == panda.host_continued
     assert (overridden.demonstrations, overridden.corrections, overridden.ablations) == (12, 0, False)
-    assert [robot for robot, _ in seen] == ["panda", "aloha", "aloha"]
+    assert aloha.preference_stages == ("bicpo-warmup", "flow-matching") and aloha.dpo_episodes < panda.dpo_episodes
+    assert panda.preference_stages == tuple(reference for reference, _, _ in pipeline.PREFERENCE_STAGES)
+    pipeline.main(["--robot", "aloha", "--out", str(tmp_path), "--preference-stages", "rtc", "--dpo-episodes", "3"])
+    assert (seen[-1][1].preference_stages, seen[-1][1].dpo_episodes) == (("rtc",), 3)
+    assert [robot for robot, _ in seen] == ["panda", "aloha", "aloha", "aloha"]
+
+
+def test_only_the_configured_preference_stages_run_and_finished_ones_are_skipped(tmp_path, monkeypatch):
+    ran = []
+    monkeypatch.setattr(pipeline, "preference_stage", lambda robot, reference, data, work, dpo, sft, **kw:
+                        ran.append((reference.name, work.name, dpo.name, sft.name)))  # fmt: skip
+    bundles = tmp_path / "bundles"
+    for name in ("bicpo-warmup", "flow-matching", "rtc", "legato", "flow-matching-dpo", "flow-matching-sft"):
+        (bundles / name).mkdir(parents=True)
+        (bundles / name / "bundle.json").write_text("{}")
+    config = dataclasses.replace(PipelineConfig(), preference_stages=("bicpo-warmup", "flow-matching", "rtc",
+                                                                       "training-rtc"))  # fmt: skip
+    pipeline.preference_stages("panda", bundles, tmp_path / "demos", tmp_path, seed=0, config=config)
+    # flow matching's stage is done, Legato's not configured, training-time RTC's reference not built
+    assert ran == [("bicpo-warmup", "bicpo-warmup", "bicpo", "bicpo-sft"), ("rtc", "rtc", "rtc-dpo", "rtc-sft")]
 
 
 def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp_path, monkeypatch):
