@@ -109,10 +109,11 @@ def main() -> None:
     print(f"{'robot':6s} " + " ".join(f"{c:>{w}s}" for c, w in zip(columns, widths)))
     for name in robots.available_robots():
         robot = robots.load_robot(name)
-        solvers = {solver: ChunkIK(robot, IKConfig(solver=solver)) for solver in ("daqp", "osqp")}
-        solvers["no-self"] = ChunkIK(without_self_collision(robot), IKConfig(solver="daqp"))
-        if args.against:
+        solvers = {"daqp": ChunkIK(robot, IKConfig(solver="daqp"))}
+        if args.against:  # timed right after the current rows, chunk by chunk
             solvers["base"] = with_baseline_collision_rows(ChunkIK(robot, IKConfig(solver="daqp")), args.against)
+        solvers["osqp"] = ChunkIK(robot, IKConfig(solver="osqp"))
+        solvers["no-self"] = ChunkIK(without_self_collision(robot), IKConfig(solver="daqp"))
         chunks = reachable_chunks(solvers["daqp"], np.random.default_rng(0), args.chunks, args.horizon, args.speed)
         times = {solver: [] for solver in solvers}
         reports, valid, same = [], 0, 0
@@ -144,7 +145,10 @@ def main() -> None:
         )
         if args.against:
             base_t = float(np.median(times["base"]))
-            print(f"{'':6s} base ({args.against}) {base_t * 1e3:.2f}ms per chunk, base / daqp {base_t / daqp_t:.3f}x, "
+            stress_times = [[_fastest(solvers[s], c, q, args.repeats)[0] for s in ("daqp", "base")] for c, q in stress]
+            stress_now, stress_base = np.median(stress_times, axis=0)
+            print(f"{'':6s} base ({args.against}): {base_t * 1e3:.2f}ms per chunk, base / daqp {base_t / daqp_t:.3f}x; "
+                  f"stress {stress_base * 1e3:.2f}ms against {stress_now * 1e3:.2f}ms, {stress_base / stress_now:.3f}x; "
                   f"the same targets and reports: {same}/{len(chunks)} chunks")
 
 
