@@ -141,6 +141,8 @@ class PipelineConfig:
             and test), each a scene of its own.
         dpo_steps, dpo_lr: optimizer steps and AdamW learning rate of every DPO and SFT run.
         preference_stages: the references (of PREFERENCE_STAGES) whose preference stage runs.
+        preference_part: episodes a preference stage records (and ranks) per saved part: an
+            interrupted stage resumes at its first missing part.
         workers: processes that record demonstrations.
         corrections: correction episodes (`bicpo_wbc.corrections`) per round, added to the
             demonstrations every policy is then trained on; 0 trains them on the demonstrations
@@ -178,6 +180,7 @@ class PipelineConfig:
     dpo_steps: int = 600
     dpo_lr: float = 2e-4
     preference_stages: tuple[str, ...] = tuple(reference for reference, _, _ in PREFERENCE_STAGES)
+    preference_part: int = 20
     workers: int = 2
     corrections: int = 720
     max_takeover: tuple[int, ...] = (15, 30, 40)
@@ -197,7 +200,7 @@ class PipelineConfig:
 #: and its flow-matching host only; table 4's ablations are the Panda's alone.
 ROBOT_BUDGETS: dict[str, dict] = {
     "aloha": {"demonstrations": 480, "corrections": 240, "ablations": False, "dpo_episodes": 40,
-              "preference_stages": ("bicpo-warmup", "flow-matching")},
+              "preference_stages": ("bicpo-warmup", "flow-matching"), "preference_part": 5},
 }  # fmt: skip
 
 
@@ -367,7 +370,8 @@ def preference_stage(
 
     bundle = load_bundle(reference, robot=robot)
     requests, pairs = preference_data(reference, robot, work, episodes=config.dpo_episodes, seed=seed,
-                                      candidates=config.candidates, workers=config.workers)  # fmt: skip
+                                      candidates=config.candidates, workers=config.workers,
+                                      part=config.preference_part)  # fmt: skip
     report = {"reference": reference.name, "requests": len(requests), "pairs": len(pairs),
               "episodes": len(np.unique(requests.episode)), "ranking": pairs.meta}  # fmt: skip
     if len(pairs) == 0:
@@ -397,10 +401,6 @@ def preference_stage(
 def _config_json(config: PipelineConfig) -> dict:
     """The pipeline config as plain JSON (dataclasses as dicts, tuples as lists)."""
     return json.loads(json.dumps(dataclasses.asdict(config)))
-
-
-#: Episodes recorded (and their candidates ranked) per saved part of a preference data set.
-PREFERENCE_PART = 20
 
 
 @dataclass(frozen=True)
@@ -465,15 +465,16 @@ def _claim_work_folder(work: Path, provenance: dict) -> None:
 
 
 def preference_data(
-    reference: Path, robot: str, work: Path, *, episodes: int, seed: int, candidates: CandidateConfig, workers: int = 1
+    reference: Path, robot: str, work: Path, *, episodes: int, seed: int, candidates: CandidateConfig, workers: int = 1,
+    part: int = 20,
 ):  # fmt: skip
     """The requests and same-condition preference pairs of the reference bundle at `reference`,
-    recorded in parts of PREFERENCE_PART episodes under `work/part-XXXX/` (requests and pairs
+    recorded in parts of `part` episodes under `work/part-XXXX/` (requests and pairs
     each; missing parts in `workers` processes, torch on one thread each), so that an
     interrupted stage resumes at its missing parts; returns their concatenation in order
     (`join_parts`), the same for any `workers`. The folder records the reference's
-    `bundle_digest`, the robot, seed, candidate settings and the IK configuration that maps the
-    candidates (`policy_ik_config`) (PROVENANCE_FILE): resuming under any other raises
+    `bundle_digest`, the robot, seed, part size, candidate settings and the IK configuration that
+    maps the candidates (`policy_ik_config`) (PROVENANCE_FILE): resuming under any other raises
     PreferenceDataError.
 
     Episode e is the full-length run of the evaluation's episode e of the set "preference"
@@ -485,13 +486,15 @@ def preference_data(
     from bicpo_wbc.train.candidates import PreferencePairs, join_parts
     from bicpo_wbc.train.requests import RequestBuffer
 
-    _claim_work_folder(work, {"robot": robot, "seed": seed, "candidates": dataclasses.asdict(candidates),
+    if part < 1:
+        raise ValueError(f"part = {part}: expected >= 1 episodes per part")
+    _claim_work_folder(work, {"robot": robot, "seed": seed, "part": part, "candidates": dataclasses.asdict(candidates),
                               "reference": bundle_digest(reference),
                               "ik": dataclasses.asdict(policy_ik_config(robot))})  # fmt: skip
-    folders = [work / f"part-{first:04d}" for first in range(0, episodes, PREFERENCE_PART)]
+    folders = [work / f"part-{first:04d}" for first in range(0, episodes, part)]
     missing = [
-        _PreferencePart(reference, robot, folder, first, min(PREFERENCE_PART, episodes - first), seed, candidates)
-        for folder, first in zip(folders, range(0, episodes, PREFERENCE_PART))
+        _PreferencePart(reference, robot, folder, first, min(part, episodes - first), seed, candidates)
+        for folder, first in zip(folders, range(0, episodes, part))
         if not (folder / "pairs" / "meta.json").is_file()
     ]  # fmt: skip
     if workers > 1 and len(missing) > 1:

@@ -124,9 +124,8 @@ def test_the_preference_stage_sets_beta_from_its_pairs_mean_energy(demos, tmp_pa
 @pytest.mark.slow
 def test_preference_data_in_parts_is_the_same_in_two_processes_and_resumes(tmp_path, monkeypatch):
     reference = _reference("bicpo", tmp_path / "reference")
-    monkeypatch.setattr(pipeline, "PREFERENCE_PART", 1)
     candidates = CandidateConfig(margin=1e-6)
-    kwargs = dict(episodes=2, seed=0, candidates=candidates)
+    kwargs = dict(episodes=2, seed=0, candidates=candidates, part=1)
     requests, pairs = pipeline.preference_data(reference, "panda", tmp_path / "work", **kwargs)
     assert sorted(p.name for p in (tmp_path / "work").iterdir()) == ["part-0000", "part-0001", pipeline.PROVENANCE_FILE]
     assert set(requests.episode.tolist()) == {0, 1} and len(pairs) > 0
@@ -162,6 +161,10 @@ def test_preference_data_resumes_only_on_parts_of_the_same_reference(tmp_path, m
         pipeline.preference_data(other, "panda", work, **kwargs)
     with pytest.raises(pipeline.PreferenceDataError, match="another candidates, seed"):
         pipeline.preference_data(first, "panda", work, **{**kwargs, "seed": 1, "candidates": CandidateConfig()})
+    with pytest.raises(pipeline.PreferenceDataError, match="another part"):  # parts seed their noise by their first episode
+        pipeline.preference_data(first, "panda", work, **kwargs, part=5)
+    with pytest.raises(ValueError, match="part = 0"):
+        pipeline.preference_data(first, "panda", tmp_path / "none", **kwargs, part=0)
     from bicpo_wbc.runtime import source
 
     unbounded = dataclasses.replace(source.policy_ik_config("panda"), seed="setpoint", stream_acceleration=None)
@@ -264,6 +267,7 @@ def test_each_robot_gets_its_own_default_budget_and_flags_override_it(tmp_path, 
     assert aloha.bicpo == panda.bicpo and aloha.host_continued == panda.host_continued
     assert (overridden.demonstrations, overridden.corrections, overridden.ablations) == (12, 0, False)
     assert aloha.preference_stages == ("bicpo-warmup", "flow-matching") and aloha.dpo_episodes < panda.dpo_episodes
+    assert aloha.preference_part < panda.preference_part == 20
     assert panda.preference_stages == tuple(reference for reference, _, _ in pipeline.PREFERENCE_STAGES)
     pipeline.main(["--robot", "aloha", "--out", str(tmp_path), "--preference-stages", "rtc", "--dpo-episodes", "3"])
     assert (seen[-1][1].preference_stages, seen[-1][1].dpo_episodes) == (("rtc",), 3)
