@@ -268,6 +268,10 @@ def test_each_robot_gets_its_own_default_budget_and_flags_override_it(tmp_path, 
     assert (overridden.demonstrations, overridden.corrections, overridden.ablations) == (12, 0, False)
     assert aloha.preference_stages == ("bicpo-warmup", "flow-matching") and aloha.dpo_episodes < panda.dpo_episodes
     assert aloha.preference_part < panda.preference_part == 20
+    # a takeover reaches as far into a task in seconds on either robot: requests of 8 cycles each
+    periods = {name: 8 * robots.robot_spec(name).control_period for name in ("panda", "aloha")}
+    reach = {name: np.array(c.max_takeover) * periods[name] for name, c in (("panda", panda), ("aloha", aloha))}
+    np.testing.assert_allclose(reach["aloha"], reach["panda"], rtol=0.02)
     assert panda.preference_stages == tuple(reference for reference, _, _ in pipeline.PREFERENCE_STAGES)
     pipeline.main(["--robot", "aloha", "--out", str(tmp_path), "--preference-stages", "rtc", "--dpo-episodes", "3"])
     assert (seen[-1][1].preference_stages, seen[-1][1].dpo_episodes) == (("rtc",), 3)
