@@ -136,6 +136,9 @@ class PipelineConfig:
             so that the hosts compete at an equal optimizer budget.
         host_continued: the hosts' further imitation segments, as the main budget's `continued`.
         batch_size, size: shared by every imitation run.
+        compiled: compile BICPO-VLA's networks in each of its trainings (round policies, imitation,
+            segments, warm-up; `train.imitation.compile_networks`: the same loss curve within
+            noise, fewer CPU seconds a step, docs/BENCHMARKS.md); the hosts train eagerly.
         dpo_episodes: full-length episodes whose requests each preference stage records, from
             the episode set "preference" (`bicpo_wbc.evaluate.SEED_SETS`, disjoint from dev
             and test), each a scene of its own.
@@ -176,6 +179,7 @@ class PipelineConfig:
     host_continued: tuple[tuple[int, float], ...] = CONTINUED_SEGMENTS
     batch_size: int = 64
     size: ModelSize = ModelSize()
+    compiled: bool = False
     dpo_episodes: int = 220
     dpo_steps: int = 600
     dpo_lr: float = 2e-4
@@ -200,9 +204,11 @@ class PipelineConfig:
 #: and its flow-matching host only; table 4's ablations are the Panda's alone. Its takeovers
 #: reach as far into a task in time as the Panda's (15, 30, 40 requests of 0.4 s): its requests
 #: come every 0.16 s (8 cycles of 20 ms), so a round's policy drives up to 2.5 times as many.
+#: Its BICPO-VLA trainings, the longest of the pipeline, run compiled.
 ROBOT_BUDGETS: dict[str, dict] = {
     "aloha": {"demonstrations": 480, "corrections": 240, "max_takeover": (38, 75, 100), "ablations": False,
-              "dpo_episodes": 40, "preference_stages": ("bicpo-warmup", "flow-matching"), "preference_part": 5},
+              "dpo_episodes": 40, "preference_stages": ("bicpo-warmup", "flow-matching"), "preference_part": 5,
+              "compiled": True},
 }  # fmt: skip
 
 
@@ -289,12 +295,13 @@ def bicpo_bundles(robot: str, data: Path, out: Path, *, seed: int, config: Pipel
     imitation = out / "bicpo" / "imitation"
     if not _done(imitation):
         train("bicpo", robot, data, out / "bicpo", steps=budget.steps, warmup_steps=0, lr=budget.lr,
-              proprio=budget.proprio, size=config.size, variant=variant, **common)  # fmt: skip
-    imitation = _continued(imitation, "bicpo", budget.continued, robot, data, out, common)
+              proprio=budget.proprio, size=config.size, variant=variant, compiled=config.compiled,
+              **common)  # fmt: skip
+    imitation = _continued(imitation, "bicpo", budget.continued, robot, data, out, common, compiled=config.compiled)
     warmup = out / "bicpo-warmup" / "final"
     if not _done(warmup):
         continue_training(imitation, robot, data, out / "bicpo-warmup", stage="warmup", steps=budget.warmup_steps,
-                          lr=warmup_lr, trains=budget.warmup_trains, **common)  # fmt: skip
+                          lr=warmup_lr, trains=budget.warmup_trains, compiled=config.compiled, **common)  # fmt: skip
     return {"imitation": imitation, "warmup": warmup}
 
 
@@ -312,15 +319,16 @@ def host_bundle(kind: str, robot: str, data: Path, out: Path, *, seed: int, conf
 
 
 def _continued(source: Path, kind: str, segments: tuple[tuple[int, float], ...], robot: str, data: Path, out: Path,
-               common: dict) -> Path:  # fmt: skip
+               common: dict, compiled: bool = False) -> Path:  # fmt: skip
     """`source` trained on by imitation through `segments` ((steps, peak lr) each), segment j
-    in `out/<kind>-continued-<j>`; a finished segment is not trained again. Returns the last
-    bundle (`source` without segments)."""
+    in `out/<kind>-continued-<j>` (BICPO-VLA's networks compiled where `compiled`); a finished
+    segment is not trained again. Returns the last bundle (`source` without segments)."""
     for j, (steps, lr) in enumerate(segments, start=1):
         folder = out / f"{kind}-continued-{j}"
         bundle = folder / ("imitation" if kind == "bicpo" else "final")
         if not _done(bundle):
-            continue_training(source, robot, data, folder, stage="imitation", steps=steps, lr=lr, **common)
+            continue_training(source, robot, data, folder, stage="imitation", steps=steps, lr=lr, compiled=compiled,
+                              **common)  # fmt: skip
         source = bundle
     return source
 
@@ -344,7 +352,7 @@ def corrected_demonstrations(robot: str, data: Path, out: Path, *, seed: int, co
             if not _done(policy / "imitation"):
                 train("bicpo", robot, train_data, policy, steps=config.correction_steps, warmup_steps=0, lr=budget.lr,
                       proprio=budget.proprio, history_dropout=budget.history_dropout, seed=seed,
-                      batch_size=config.batch_size, size=config.size)  # fmt: skip
+                      batch_size=config.batch_size, size=config.size, compiled=config.compiled)  # fmt: skip
             episodes = record_corrections(policy / "imitation", config.corrections, seed=seed, max_takeover=max_takeover,
                                           workers=config.workers, suite=robot, first=(j - 1) * config.corrections,
                                           store=EpisodeStore(policy / "correction-episodes"))  # fmt: skip
@@ -551,6 +559,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--host-lr", type=positive_float, default=defaults.host_lr)
     parser.add_argument("--host-continued", type=segments, default=defaults.host_continued, metavar="STEPS@LR,...",
                         help="the hosts' imitation segments after --host-steps ('none')")
+    parser.add_argument("--compile", dest="compiled", action=argparse.BooleanOptionalAction, default=defaults.compiled,
+                        help="compile BICPO-VLA's networks in its trainings (torch.compile; eager where it cannot)")
     parser.add_argument("--dpo-episodes", type=positive_int, default=defaults.dpo_episodes,
                         help="full-length episodes whose requests each preference stage records")
     parser.add_argument("--preference-stages", nargs="+", default=list(defaults.preference_stages),
@@ -585,7 +595,7 @@ def main(argv: list[str] | None = None) -> None:
                                   history_dropout=args.history_dropout, continued=args.continued,
                                   warmup_trains=args.warmup_trains),
         host_steps=args.host_steps, host_lr=args.host_lr, host_continued=args.host_continued,
-        dpo_episodes=args.dpo_episodes, preference_stages=tuple(args.preference_stages),
+        dpo_episodes=args.dpo_episodes, preference_stages=tuple(args.preference_stages), compiled=args.compiled,
         dpo_steps=args.dpo_steps, dpo_lr=args.dpo_lr,
         dpo_beta_scale=args.dpo_beta_scale, hosts=tuple(args.hosts),
         candidates=dataclasses.replace(defaults.candidates, energy_window=args.dpo_window,

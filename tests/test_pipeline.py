@@ -267,7 +267,7 @@ def test_each_robot_gets_its_own_default_budget_and_flags_override_it(tmp_path, 
     assert aloha.bicpo == panda.bicpo and aloha.host_continued == panda.host_continued
     assert (overridden.demonstrations, overridden.corrections, overridden.ablations) == (12, 0, False)
     assert aloha.preference_stages == ("bicpo-warmup", "flow-matching") and aloha.dpo_episodes < panda.dpo_episodes
-    assert aloha.preference_part < panda.preference_part == 20
+    assert aloha.preference_part < panda.preference_part == 20 and aloha.compiled and not panda.compiled
     # a takeover reaches as far into a task in seconds on either robot: requests of 8 cycles each
     periods = {name: 8 * robots.robot_spec(name).control_period for name in ("panda", "aloha")}
     reach = {name: np.array(c.max_takeover) * periods[name] for name, c in (("panda", panda), ("aloha", aloha))}
@@ -296,12 +296,14 @@ def test_only_the_configured_preference_stages_run_and_finished_ones_are_skipped
 def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp_path, monkeypatch):
     """With continued segments, BICPO-VLA's imitation is trained on segment by segment, each in
     its own folder, and the warm-up (of the budget's scope) starts from the last; a host gets
-    its segments the same way; finished parts are not trained again."""
-    calls = []
+    its segments the same way; finished parts are not trained again. `compiled` reaches every
+    BICPO-VLA training and no host's."""
+    calls, compiled = [], []
 
     def fake_train(kind, robot, data, out, **kwargs):
         calls.append(("train", kind, out.relative_to(tmp_path).as_posix(), kwargs["steps"], kwargs.get("warmup_steps"),
                       kwargs["lr"]))  # fmt: skip
+        compiled.append(kwargs.get("compiled", False))
         folder = out / ("imitation" if kind == "bicpo" else "final")
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "bundle.json").write_text("{}")
@@ -310,6 +312,7 @@ def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp
     def fake_continue(source, robot, data, out, *, stage, steps, lr, trains="all", **kwargs):
         calls.append(("continue", source.relative_to(tmp_path).as_posix(), out.relative_to(tmp_path).as_posix(),
                       stage, steps, lr, trains))  # fmt: skip
+        compiled.append(kwargs.get("compiled", False))
         bicpo_imitation = stage == "imitation" and out.name.startswith("bicpo-")
         folder = out / ("imitation" if bicpo_imitation else "final")
         folder.mkdir(parents=True, exist_ok=True)
@@ -320,7 +323,7 @@ def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp
     monkeypatch.setattr(pipeline, "continue_training", fake_continue)
     budget = dataclasses.replace(PipelineConfig().bicpo, steps=10, warmup_steps=4, lr=1e-3, warmup_lr=1e-4,
                                  continued=((6, 3e-4), (5, 2e-4)), warmup_trains="handoff")  # fmt: skip
-    config = PipelineConfig(bicpo=budget, host_steps=10, host_continued=((6, 2e-4),))
+    config = PipelineConfig(bicpo=budget, host_steps=10, host_continued=((6, 2e-4),), compiled=True)
     written = pipeline.bicpo_bundles("panda", demos, tmp_path, seed=0, config=config)
     assert written == {"imitation": tmp_path / "bicpo-continued-2" / "imitation",
                        "warmup": tmp_path / "bicpo-warmup" / "final"}  # fmt: skip
@@ -334,6 +337,7 @@ def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp
         ("train", "legato", "legato", 10, None, config.host_lr),
         ("continue", "legato/final", "legato-continued-1", "imitation", 6, 2e-4, "all"),
     ]
+    assert compiled == [True, True, True, True, False, False]
     assert pipeline.bicpo_bundles("panda", demos, tmp_path, seed=0, config=config) == written
     assert pipeline.host_bundle("legato", "panda", demos, tmp_path, seed=0, config=config) == host
     assert len(calls) == 6  # nothing trained again
