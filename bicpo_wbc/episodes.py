@@ -316,3 +316,22 @@ def make_scene_instruction_episode(seeds: tuple[int, int], suite: str = "panda")
     (0: the scene's own instruction, as `make_expert_episode`; others: `instruction_seed`)."""
     scene_seed, variant = seeds
     return make_expert_episode(scene_seed, suite, instruction_seed=variant or None)
+
+
+@dataclass(frozen=True)
+class DemonstrationJob:
+    """One demonstration to record (`record_demonstration`): scene `scene_seed` of `suite` under
+    its instruction variant `variant`; picklable, and keyed by `bicpo_wbc.episode_store`."""
+
+    scene_seed: int
+    variant: int
+    suite: str
+
+    def stored_as(self, digest) -> dict:
+        """The demonstration as the store keys it (no bundle drives it)."""
+        return {"demonstration": {"scene_seed": self.scene_seed, "variant": self.variant, "suite": self.suite}}
+
+
+def record_demonstration(job: DemonstrationJob) -> Episode:
+    """`make_scene_instruction_episode` of the job (for `bicpo_wbc.data.generate_episodes`)."""
+    return make_scene_instruction_episode((job.scene_seed, job.variant), job.suite)

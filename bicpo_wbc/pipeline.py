@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import shutil
 import time
@@ -52,7 +51,7 @@ from bicpo_wbc.cli import (
 from bicpo_wbc.corrections import record_corrections
 from bicpo_wbc.data import generate_episodes, load_dataset, write_dataset
 from bicpo_wbc.episode_store import EpisodeStore
-from bicpo_wbc.episodes import make_scene_instruction_episode
+from bicpo_wbc.episodes import DemonstrationJob, record_demonstration
 from bicpo_wbc.errors import BicpoError
 from bicpo_wbc.runtime.bundle import (
     bundle_digest,
@@ -220,13 +219,14 @@ def robot_config(robot: str) -> PipelineConfig:
 def demonstrations(robot: str, out: Path, count: int, seed: int, workers: int, instructions_per_scene: int = 1) -> Path:
     """Record `count` scripted-expert episodes (successful ones kept) into `out`: count /
     instructions_per_scene scenes, each demonstrated under that many instructions (its own and
-    variants drawn by `make_scene_instruction_episode`)."""
+    variants drawn by `make_scene_instruction_episode`). Each is kept as it finishes in the
+    episode store `<out>-episodes`, so an interrupted recording resumes where it stopped."""
     if instructions_per_scene < 1:
         raise ValueError(f"instructions_per_scene = {instructions_per_scene}, expected >= 1")
     scenes = -(-count // instructions_per_scene)
-    seeds = [(seed * 1_000_003 + i, v) for i in range(scenes) for v in range(instructions_per_scene)][:count]
-    make = functools.partial(make_scene_instruction_episode, suite=robot)
-    episodes = [e for e in generate_episodes(make, seeds, workers=workers) if e.success]
+    jobs = [DemonstrationJob(seed * 1_000_003 + i, v, robot) for i in range(scenes) for v in range(instructions_per_scene)]
+    store = EpisodeStore(out.with_name(out.name + "-episodes"))  # an interrupted recording resumes
+    episodes = [e for e in generate_episodes(record_demonstration, jobs[:count], workers=workers, store=store) if e.success]
     if not episodes:
         raise RuntimeError(f"no scripted-expert episode of {robot} succeeded")
     fps = 1.0 / robots.robot_spec(robot).control_period

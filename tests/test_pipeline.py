@@ -402,3 +402,22 @@ def test_the_segments_flag_parses_steps_at_learning_rates(tmp_path, monkeypatch,
         with pytest.raises(SystemExit) as stop:
             pipeline.main(["--robot", "panda", "--out", str(tmp_path), "--continued", bad])
         assert stop.value.code == 2 and "--continued" in capsys.readouterr().err
+
+@pytest.mark.slow
+def test_an_interrupted_recording_of_demonstrations_resumes_from_its_store(tmp_path, monkeypatch):
+    written = pipeline.demonstrations("panda", tmp_path / "demos", 2, seed=0, workers=1, instructions_per_scene=2)
+    assert len(list((tmp_path / "demos-episodes").glob("*.pkl"))) == 2
+    first = load_dataset(written).episodes
+    shutil.rmtree(written)  # stopped before the dataset was written
+
+    def refuse(job):
+        raise AssertionError(f"demonstration {job} recorded again")
+
+    monkeypatch.setattr(pipeline, "record_demonstration", refuse)
+    again = load_dataset(pipeline.demonstrations("panda", tmp_path / "demos", 2, seed=0, workers=1,
+                                                 instructions_per_scene=2)).episodes  # fmt: skip
+    assert [e.instruction for e in again] == [e.instruction for e in first]
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a.action, b.action)
+    with pytest.raises(AssertionError, match="recorded again"):  # another folder keeps its own store
+        pipeline.demonstrations("panda", tmp_path / "other", 2, seed=0, workers=1, instructions_per_scene=2)
