@@ -87,6 +87,7 @@ class Robot:
         self.pin_model = self._build_pinocchio()
         self.pin_data = self.pin_model.createData()
         self._selection = self._channel_selection()  # (nq, n)
+        self._channel_of_q = self._selection.argmax(axis=1)  # (nq,): S @ q == q[_channel_of_q]
         self._ee_frame_ids = self._frame_ids()
         self.mj_model = self.mj_spec().compile()
         self.mj_indices = self.joint_indices(self.mj_model)
@@ -111,7 +112,8 @@ class Robot:
         return pin.buildModelFromMJCF(str(self._description))
 
     def _channel_selection(self) -> np.ndarray:
-        """Matrix S (nq, n) with q_pinocchio = S @ q_channels (nq = nv: 1-dof joints only)."""
+        """Matrix S (nq, n) with q_pinocchio = S @ q_channels (nq = nv: 1-dof joints only), each
+        joint driven by one channel (a row holds a single 1)."""
         model = self.pin_model
         if model.nq != model.nv:
             raise RobotSpecError(f"{self.spec.source}: only 1-dof joints are supported (nq={model.nq}, nv={model.nv})")
@@ -120,7 +122,10 @@ class Robot:
             for joint in channel.joints:
                 if not model.existJointName(joint):
                     raise RobotSpecError(f"{self.spec.source}: channel {channel.name!r} names unknown joint {joint!r}")
-                selection[model.joints[model.getJointId(joint)].idx_q, c] = 1.0
+                row = model.joints[model.getJointId(joint)].idx_q
+                if selection[row].any():
+                    raise RobotSpecError(f"{self.spec.source}: joint {joint!r} is named by two channels")
+                selection[row, c] = 1.0
         unused = [model.names[j] for j in range(1, model.njoints) if not selection[model.joints[j].idx_q].any()]
         if unused:
             raise RobotSpecError(f"{self.spec.source}: joints {unused} are driven by no channel")
@@ -249,8 +254,8 @@ class Robot:
         return q
 
     def to_model_configuration(self, q: np.ndarray) -> np.ndarray:
-        """Channel vector (n,) -> Pinocchio configuration (nq,)."""
-        return self._selection @ q
+        """Channel vector (n,) -> Pinocchio configuration (nq,): S @ q, each joint its channel's value."""
+        return np.asarray(q, dtype=np.float64)[self._channel_of_q]
 
     def channel_jacobian_map(self) -> np.ndarray:
         """S (nv, n): model velocities from channel velocities; J_channel = J_model @ S."""
@@ -274,7 +279,7 @@ class Robot:
         if not (q.shape == low.shape and ((q >= low) & (q <= high)).all()):  # NaN never passes
             q = self.check_configuration(q, tolerance=POSITION_SLACK)  # raises, naming the problem
         model, data = self.pin_model, self.pin_data
-        pin.forwardKinematics(model, data, self._selection @ q, self._selection @ v)
+        pin.forwardKinematics(model, data, q[self._channel_of_q], np.asarray(v, dtype=np.float64)[self._channel_of_q])
         frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         poses = np.array([pin.updateFramePlacement(model, data, f).homogeneous for f in self._ee_frame_ids])
         velocities = np.array([pin.getFrameVelocity(model, data, f, frame).vector for f in self._ee_frame_ids])

@@ -1,10 +1,13 @@
 """Robot: Pinocchio and MuJoCo kinematics agree; Jacobians are the derivative of fk."""
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
 
-from robots import ConfigurationError, mujoco_frame_pose
+from robots import ConfigurationError, RobotSpecError, mujoco_frame_pose
+from robots.model import Robot
 
 
 def test_pinocchio_and_mujoco_agree_on_every_end_effector_pose(robot):
@@ -68,3 +71,13 @@ def test_the_gripper_channel_moves_both_fingers(panda):
 def test_bad_configurations_raise(panda, q, message):
     with pytest.raises(ConfigurationError, match=message):
         panda.fk(q)
+
+
+def test_a_joint_named_by_two_channels_is_refused(panda):
+    """A model joint takes one channel's value (`to_model_configuration` gathers it)."""
+    channels = list(panda.spec.channels)
+    channels[1] = dataclasses.replace(channels[1], joints=channels[0].joints)
+    with pytest.raises(RobotSpecError, match="named by two channels"):
+        Robot(dataclasses.replace(panda.spec, channels=tuple(channels)))
+    q = panda.spec.home
+    np.testing.assert_array_equal(panda.to_model_configuration(q), panda.channel_jacobian_map() @ q)
