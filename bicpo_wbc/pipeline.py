@@ -198,12 +198,12 @@ class PipelineConfig:
 
 #: Where a robot's budget departs from `PipelineConfig`'s (the Panda's): field -> value. ALOHA's
 #: episodes are longer and drive two arms, and its IK checks many more pairs per candidate, so it
-#: records fewer demonstrations, corrections per round and preference episodes (a failing
-#: episode makes five times the Panda's requests), and runs the preference stages of BICPO-VLA
-#: and its flow-matching host only; table 4's ablations are the Panda's alone. Its takeovers
-#: reach as far into a task in time as the Panda's (15, 30, 40 requests of 0.4 s): its requests
-#: come every 0.16 s (8 cycles of 20 ms), so a round's policy drives up to 2.5 times as many.
-#: Its BICPO-VLA trainings, the longest of the pipeline, run compiled.
+#: records fewer demonstrations, corrections per round and preference episodes (a failing episode
+#: runs 25 s at a request every 0.16 s, the Panda's 20 s at one every 0.4 s), and runs the
+#: preference stages of BICPO-VLA and its flow-matching host only; table 4's ablations are the
+#: Panda's alone. Its takeovers reach as far into a task in time as the Panda's (15, 30, 40
+#: requests of 0.4 s), so a round's policy drives up to 2.5 times as many requests. Its BICPO-VLA
+#: trainings, the longest of the pipeline, run compiled.
 ROBOT_BUDGETS: dict[str, dict] = {
     "aloha": {"demonstrations": 480, "corrections": 240, "max_takeover": (38, 75, 100), "ablations": False,
               "dpo_episodes": 40, "preference_stages": ("bicpo-warmup", "flow-matching"), "preference_part": 5,
