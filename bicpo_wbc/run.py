@@ -42,6 +42,9 @@ _ROWS = {
     "flow-matching": [],
 }
 _NAIVE = ("flow matching, naive async", "flow-matching")
+#: Episodes per method when --episodes is not given: as many as fit in 10 minutes on a 2-core CPU
+#: (an ALOHA episode runs 25 s of 20 ms cycles with two arms' IK, a Panda one 20 s of 50 ms).
+DEFAULT_EPISODES = {"panda": 30, "aloha": 10}
 
 
 def available_robots() -> tuple[str, ...]:
@@ -95,7 +98,10 @@ def _parser() -> argparse.ArgumentParser:
         "--delay", default="3,4,5", type=parse_delay,
         help="inference delay k in control cycles: an int, a set '3,4,5' (default), or 'wallclock'",
     )  # fmt: skip
-    parser.add_argument("--episodes", default=30, type=positive_int, help="episodes per method (default 30)")
+    parser.add_argument(
+        "--episodes", default=None, type=positive_int,
+        help="episodes per method (default: as many as fit in 10 minutes here, 30 on the Panda, 10 on ALOHA)",
+    )  # fmt: skip
     parser.add_argument(
         "--seed", default=0, type=non_negative_int,
         help="seed of the episode set (default 0: the dev set of bicpo_wbc.evaluate.SEED_SETS)",
@@ -122,8 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     from bicpo_wbc.runtime.bundle import BundleError
 
     try:
+        episodes = args.episodes or DEFAULT_EPISODES.get(args.robot, DEFAULT_EPISODES["panda"])
         return _run(
-            args.robot, args.policy, args.delay, args.episodes, args.seed, Path(args.out), args.render, args.train,
+            args.robot, args.policy, args.delay, episodes, args.seed, Path(args.out), args.render, args.train,
             args.workers,
         )  # fmt: skip
     except BundleError as exc:  # a missing, corrupt or mismatched checkpoint

@@ -337,3 +337,14 @@ def test_ik_overrides_make_rows_and_bad_ones_stop_the_command_line(tmp_path, cap
     with pytest.raises(SystemExit):  # the policies' stream bound needs the command seed
         evaluate.main(["--bundle", str(tmp_path), "--ik", "seed=setpoint"])
     assert "needs seed = 'command'" in capsys.readouterr().err
+
+
+def test_each_robot_runs_its_own_default_number_of_episodes(monkeypatch):
+    import bicpo_wbc.run as run
+
+    seen = []
+    monkeypatch.setattr(run, "_run", lambda robot, policy, delay, episodes, *rest: seen.append((robot, episodes)) or 0)
+    for argv in (["--robot", "panda"], ["--robot", "aloha"], ["--robot", "aloha", "--episodes", "4"]):
+        assert main(argv) == 0
+    assert seen == [("panda", 30), ("aloha", 10), ("aloha", 4)]
+    assert set(run.DEFAULT_EPISODES) == set(run.available_robots())
