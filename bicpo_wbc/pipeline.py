@@ -273,7 +273,14 @@ def build_all(robot: str, out: Path, *, seed: int = 0, config: PipelineConfig = 
 def preference_stages(robot: str, bundles: Path, data: Path, out: Path, *, seed: int, config: PipelineConfig) -> None:
     """The preference stage (`preference_stage`) of each reference in `config.preference_stages`
     whose bundle is in `bundles` and whose DPO and SFT bundles are not yet (PREFERENCE_STAGES
-    names them), with its work folder in `out/preference/<reference>`."""
+    names them), with its work folder in `out/preference/<reference>`.
+
+    Raises:
+        ValueError: `config.preference_stages` names a reference PREFERENCE_STAGES does not."""
+    known = [reference for reference, _, _ in PREFERENCE_STAGES]
+    unknown = sorted(set(config.preference_stages) - set(known))
+    if unknown:
+        raise ValueError(f"preference_stages {unknown}: expected any of {known}")
     for reference, dpo, sft in PREFERENCE_STAGES:
         if reference not in config.preference_stages:
             continue

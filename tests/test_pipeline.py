@@ -291,6 +291,9 @@ def test_only_the_configured_preference_stages_run_and_finished_ones_are_skipped
     pipeline.preference_stages("panda", bundles, tmp_path / "demos", tmp_path, seed=0, config=config)
     # flow matching's stage is done, Legato's not configured, training-time RTC's reference not built
     assert ran == [("bicpo-warmup", "bicpo-warmup", "bicpo", "bicpo-sft"), ("rtc", "rtc", "rtc-dpo", "rtc-sft")]
+    with pytest.raises(ValueError, match=r"\['bicpo'\]"):  # a DPO bundle's name, not a reference's
+        pipeline.preference_stages("panda", bundles, tmp_path / "demos", tmp_path, seed=0,
+                                   config=dataclasses.replace(config, preference_stages=("bicpo",)))  # fmt: skip
 
 
 def test_continued_segments_train_imitation_further_before_the_warmup(demos, tmp_path, monkeypatch):
